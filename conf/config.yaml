@@ -1,0 +1,21 @@
+# rfodg-jax: the main job's configuration. Every knob is here or in a group below;
+# override on the command line, e.g.  python scripts/generate.py trajectory.num_flights=4096 output.dir=/data/x
+defaults:
+  - terrain: default
+  - trajectory: mixed
+  - vehicle: quad_1p5kg
+  - controller: se3
+  - physics: default
+  - output: default
+  - override hydra/job_logging: stdout
+  - _self_
+
+seed: 0  # every random draw derives from (seed, flight_id)
+
+hydra:
+  # Hydra writes nothing of its own: the resolved config is stored in the dataset's manifest.json.
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

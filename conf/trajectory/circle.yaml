@@ -1,0 +1,5 @@
+defaults:
+  - mixed
+  - _self_
+name: circle
+types: [circle]

@@ -1,0 +1,33 @@
+"""Console entry points. ``rfodg-generate`` / ``python scripts/generate.py`` run the main job."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+log = logging.getLogger("rfodg_jax")
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def main(cfg: DictConfig) -> None:
+    # Libraries (JAX, MJX) chat at INFO on the root logger; keep their warnings, show our progress.
+    logging.getLogger().setLevel(logging.WARNING)
+    log.setLevel(logging.INFO)
+    from rfodg_jax.errors import RfodgError
+    from rfodg_jax.pipeline import generate
+
+    try:
+        out = generate(cfg)
+    except RfodgError as e:
+        print(f"rfodg-generate: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(f"dataset written to {out}")
+
+
+if __name__ == "__main__":
+    main()

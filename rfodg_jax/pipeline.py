@@ -1,0 +1,395 @@
+"""The generation job, end to end: config → terrain → placed flights → batched simulation →
+Parquet shards + region files + manifest. This is the I/O edge; the JAX core it calls is pure.
+
+Order matters for "bad input loses nothing": every check that can fail on the user's input (config
+values, terrain files, placement, the output folder) runs before the first byte is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from rfodg_jax import controller as ctl
+from rfodg_jax import manifest as mf
+from rfodg_jax import default_region, placement, quadrotor, rollout, terrain
+from rfodg_jax.errors import ConfigError, OutputError
+from rfodg_jax.overview import draw_overview
+from rfodg_jax.trajectories import KIND_NAMES, position
+from rfodg_jax.writer import BatchSpool, sha256_of, write_json_atomic, write_shard
+
+log = logging.getLogger("rfodg_jax")
+
+# Spool columns: rows of the rollout → dataset columns (float32 unless said).
+_SPOOL = {
+    "tx": np.float32, "ty": np.float32, "tz": np.float32,
+    "vel_x": np.float32, "vel_y": np.float32, "vel_z": np.float32,
+    "orientation_x": np.float32, "orientation_y": np.float32, "orientation_z": np.float32,
+    "qw": np.float32, "qx": np.float32, "qy": np.float32, "qz": np.float32,
+    "gt_angular_vel_x": np.float32, "gt_angular_vel_y": np.float32, "gt_angular_vel_z": np.float32,
+    "terrain_elevation": np.float32, "crashed": np.bool_,
+    "ref_x": np.float32, "ref_y": np.float32, "ref_z": np.float32,  # internal: tracking error
+}
+_INTERNAL = {"ref_x", "ref_y", "ref_z"}
+
+
+def rows_to_columns(rows: dict) -> dict:
+    """Rollout rows {name: (T, B, k)} → spool columns {name: (T, B)}."""
+    out = {}
+    for key, names in [("pos_m", ("tx", "ty", "tz")), ("vel_mps", ("vel_x", "vel_y", "vel_z")),
+                       ("rpy_rad", ("orientation_x", "orientation_y", "orientation_z")),
+                       ("quat_wxyz", ("qw", "qx", "qy", "qz")),
+                       ("omega_radps", ("gt_angular_vel_x", "gt_angular_vel_y", "gt_angular_vel_z")),
+                       ("ref_pos_m", ("ref_x", "ref_y", "ref_z"))]:
+        arr = np.asarray(rows[key])
+        for j, n in enumerate(names):
+            out[n] = arr[..., j]
+    out["terrain_elevation"] = np.asarray(rows["terrain_m"])
+    out["crashed"] = np.asarray(rows["crashed"])
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """The validated, typed view of the Hydra config that the job needs."""
+
+    seed: int
+    num_flights: int
+    first_flight_id: int
+    duration_s: float | None
+    loops: float | None
+    placement: placement.PlacementConfig
+    vehicle: quadrotor.QuadrotorParams
+    controller: ctl.ControllerConfig
+    physics_rate_hz: float
+    row_rate_hz: float
+    terrain_contact: bool
+    touch_tolerance_m: float
+    batch_size: int
+    chunk_rows: int
+    flights_per_shard: int
+    out_dir: Path
+    overwrite: bool
+    progress: bool
+    compression: str
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.physics_rate_hz / self.row_rate_hz))
+
+    @classmethod
+    def from_cfg(cls, cfg: DictConfig) -> "Settings":
+        t, ph, out = cfg.trajectory, cfg.physics, cfg.output
+
+        def pos_int(v, name):
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+            return v
+
+        def pos_float(v, name, allow_none=False):
+            if v is None and allow_none:
+                return None
+            try:
+                f = float(v)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{name} must be a number, got {v!r}") from None
+            if not (math.isfinite(f) and f > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+            return f
+
+        duration = pos_float(t.get("duration_s"), "trajectory.duration_s", allow_none=True)
+        loops = pos_float(t.get("loops"), "trajectory.loops", allow_none=True)
+        if (duration is None) == (loops is None):
+            raise ConfigError("set exactly one of trajectory.duration_s and trajectory.loops (the other to null)")
+        rate = pos_float(ph.rate_hz, "physics.rate_hz")
+        row_rate = pos_float(out.row_rate_hz, "output.row_rate_hz")
+        sub = rate / row_rate
+        if abs(sub - round(sub)) > 1e-9 or round(sub) < 1:
+            raise ConfigError(f"physics.rate_hz ({rate}) must be an integer multiple of output.row_rate_hz ({row_rate})")
+        fps = pos_int(out.flights_per_shard, "output.flights_per_shard")
+        bs = pos_int(ph.batch_size, "physics.batch_size")
+        bs = max(fps, bs // fps * fps)  # whole shards per batch
+        chunk_rows = max(1, int(round(pos_float(ph.chunk_s, "physics.chunk_s") * row_rate)))
+        first = t.get("first_flight_id", 0)
+        if not isinstance(first, int) or first < 0:
+            raise ConfigError(f"trajectory.first_flight_id must be an integer ≥ 0, got {first!r}")
+        seed = cfg.seed
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise ConfigError(f"seed must be an integer, got {seed!r}")
+        if out.dir is None or str(out.dir).strip() == "":
+            raise ConfigError("output.dir must name a folder")
+        return cls(
+            seed=seed, num_flights=pos_int(t.num_flights, "trajectory.num_flights"), first_flight_id=first,
+            duration_s=duration, loops=loops, placement=placement.PlacementConfig.from_cfg(t),
+            vehicle=quadrotor.QuadrotorParams.from_cfg(cfg.vehicle), controller=ctl.ControllerConfig.from_cfg(cfg.controller),
+            physics_rate_hz=rate, row_rate_hz=row_rate, terrain_contact=bool(ph.terrain_contact),
+            touch_tolerance_m=float(ph.touch_tolerance_m), batch_size=bs, chunk_rows=chunk_rows,
+            flights_per_shard=fps, out_dir=Path(str(out.dir)).expanduser().resolve(), overwrite=bool(out.overwrite),
+            progress=bool(out.get("progress", True)), compression=str(out.compression),
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# Output folder
+
+
+def check_output_writable(out: Path) -> None:
+    """Fail early, before any work, if ``out`` cannot be created or written."""
+    p = out
+    while not p.exists():
+        p = p.parent
+    if not p.is_dir():
+        raise OutputError(f"output.dir {out}: {p} exists and is not a folder")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise OutputError(f"output.dir {out}: no permission to write in {p}")
+
+
+def prepare_output(out: Path, fp: str, overwrite: bool) -> dict:
+    """Create ``out`` or take up an earlier run there. Returns {shard path: record} of shards
+    that an earlier run with the same fingerprint completed and that still check out."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".rfodg-write-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise OutputError(f"output.dir {out} cannot be written: {e.strerror or e}") from None
+    man_path = out / "manifest.json"
+    if not man_path.exists():
+        stray = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+        if stray and not overwrite:
+            raise OutputError(f"output.dir {out} is not empty and holds no rfodg dataset ({', '.join(stray[:5])}); "
+                              "choose a new folder or set output.overwrite=true")
+        return {}
+    import json
+
+    try:
+        old = json.loads(man_path.read_text())
+    except (OSError, ValueError) as e:
+        raise OutputError(f"{man_path} is unreadable ({e}); remove it or set output.overwrite=true") from None
+    if old.get("fingerprint") != fp:
+        if not overwrite:
+            raise OutputError(f"output.dir {out} holds a dataset made with a different config or engine version; "
+                              "choose another output.dir or set output.overwrite=true to replace it")
+        for name in ("shards", "region", "data_recordings"):
+            shutil.rmtree(out / name, ignore_errors=True)
+        man_path.unlink()
+        return {}
+    done = {}
+    for rec in old.get("shards", []):
+        p = out / rec["path"]
+        if p.exists() and sha256_of(p) == rec["sha256"]:
+            done[rec["path"]] = rec
+    return done
+
+
+# ----------------------------------------------------------------------------------------------
+# The job
+
+
+def load_terrain(cfg: DictConfig) -> terrain.Region:
+    tc = cfg.terrain
+    dem, ortho = tc.get("dem"), tc.get("ortho")
+    if dem is None:
+        if ortho is not None:
+            raise ConfigError("terrain.ortho is set but terrain.dem is not; give the DEM the orthophoto belongs to")
+        dem, ortho = default_region.ensure_default_region(tc.get("cache_dir"))
+    return terrain.load_region(dem, ortho, resolution_m=tc.get("resolution_m"),
+                               ortho_resolution_m=float(tc.get("ortho_resolution_m", 1.0)),
+                               relief_resolution_m=tc.get("relief_resolution_m"))
+
+
+def flight_durations(s: Settings, trajs) -> np.ndarray:
+    if s.duration_s is not None:
+        return np.full(len(trajs.radius_m), s.duration_s)
+    return s.loops * 2 * np.pi / np.asarray(trajs.omega_radps, np.float64)
+
+
+def generate(cfg: DictConfig) -> Path:
+    """Run the job for a composed Hydra config; returns the dataset folder."""
+    t_start = time.time()
+    s = Settings.from_cfg(cfg)
+    cfg_dict = OmegaConf.to_container(cfg, resolve=True)
+    check_output_writable(s.out_dir)
+
+    region = load_terrain(cfg)
+    hf = region.heightfield()
+    g = region.grid
+    log.info("terrain: %s → world grid %d × %d px at %.1f m (%.0f × %.0f m), %.0f-%.0f m AMSL, %d nodata filled; ortho %s",
+             region.source_dem, g.nx, g.ny, g.res_m, g.nx * g.res_m, g.ny * g.res_m, region.dem_m.min(),
+             region.dem_m.max(), region.nodata_filled, region.source_ortho or "shaded relief")
+    ids = s.first_flight_id + np.arange(s.num_flights, dtype=np.int64)
+    trajs, info = placement.place_flights(s.seed, ids, hf, s.placement)
+    durations = flight_durations(s, trajs)
+    n_rows = np.floor(durations * s.row_rate_hz + 1e-6).astype(np.int64) + 1
+    log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
+             s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
+
+    fp = mf.fingerprint(cfg_dict)
+    done = prepare_output(s.out_dir, fp, s.overwrite)
+    out = s.out_dir
+    (out / "shards").mkdir(exist_ok=True)
+    tmp_root = out / f".tmp-{os.getpid()}"
+
+    region_files = terrain.write_region(region, out / "region")
+    manifest = {
+        "format_version": mf.FORMAT_VERSION, "complete": False, "fingerprint": fp, "engine": mf.engine_info(),
+        "config": cfg_dict, "seed": s.seed,
+        "world_frame": region.frame.to_dict(),
+        "region": {
+            **region_files, "overview": "region/overview.png",
+            "bounds_world": list(region.grid.bounds_m), "bounds_wgs84": region.bounds_wgs84(),
+            "resolution_m": region.grid.res_m, "ortho_resolution_m": region.ortho_grid.res_m,
+            "size_px": [region.grid.nx, region.grid.ny],
+            "elevation_range_m": [float(region.dem_m.min()), float(region.dem_m.max())],
+            "source_dem": region.source_dem, "source_ortho": region.source_ortho,
+            "ortho_is_shaded_relief": region.source_ortho is None, "ortho_coverage": region.ortho_coverage,
+            "nodata_filled": region.nodata_filled,
+        },
+        "physics": {
+            "engine": "mujoco-mjx", "rate_hz": s.physics_rate_hz, "integrator": "Euler",
+            "terrain_contact": s.terrain_contact,
+            "crash_check": "MJX sphere-heightfield contact" if s.terrain_contact else "height query h(x, y) under the collision sphere",
+            "vehicle": dataclasses.asdict(s.vehicle), "controller": dataclasses.asdict(s.controller),
+        },
+        "rows": {"rate_hz": s.row_rate_hz, "sorted_by": ["flight_id", "timestamp"]},
+        "sensors": {}, "tf": [],
+        "flights": [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))],
+        "shards": [],
+    }
+
+    vp = s.vehicle
+    geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m),
+                                             float(hf.dx_m), float(hf.dy_m))
+    _, model = quadrotor.build_model(vp, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
+    cp = ctl.make_params(vp, s.controller)
+
+    B = min(s.batch_size, -(-s.num_flights // s.flights_per_shard) * s.flights_per_shard)
+    batches = [(b0, min(b0 + B, s.num_flights)) for b0 in range(0, s.num_flights, B)]
+    total_rows = int(n_rows.sum())
+    log.info("simulating %d flights in %d batch(es) of %d on %s, %s", s.num_flights, len(batches), B,
+             jax.default_backend(), "MJX terrain contact" if s.terrain_contact else "height-query crash check")
+    bar = tqdm(total=total_rows, unit="row", unit_scale=True, desc="flights 0/%d" % s.num_flights,
+               disable=not s.progress, dynamic_ncols=True)
+    shard_recs = {}
+    flights_done = 0
+    try:
+        for b0, b1 in batches:
+            shard_ranges = [(f0, min(f0 + s.flights_per_shard, b1)) for f0 in range(b0, b1, s.flights_per_shard)]
+            names = [f"shards/part-{f0 // s.flights_per_shard:05d}.parquet" for f0, _ in shard_ranges]
+            if all(n in done for n in names):
+                for n in names:
+                    shard_recs[n] = done[n]
+                _restore_flight_results(manifest, done, names, b0, b1)
+                flights_done += b1 - b0
+                bar.update(int(n_rows[b0:b1].sum()))
+                bar.set_description(f"flights {flights_done}/{s.num_flights}")
+                continue
+            sl = np.r_[b0:b1, np.full(B - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
+            batch_trajs = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs)
+            T = int(n_rows[b0:b1].max())
+            spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
+            try:
+                states = rollout.init_flights(model, cp, batch_trajs)
+                for r0 in range(0, T, s.chunk_rows):
+                    states, rows = rollout.simulate_chunk(
+                        model, hf, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
+                        terrain_contact=s.terrain_contact, collision_radius_m=vp.collision_radius_m,
+                        touch_tolerance_m=s.touch_tolerance_m)
+                    n_valid = min(s.chunk_rows, T - r0)
+                    spool.put(r0, rows_to_columns(rows), n_valid)
+                    bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
+                crash_t = np.asarray(states.crash_time_s)
+                for (f0, f1), name in zip(shard_ranges, names):
+                    rec = _write_shard(out, name, spool, f0 - b0, f1 - b0, ids[f0:f1], n_rows[f0:f1], s, region,
+                                       manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0])
+                    shard_recs[name] = rec
+            finally:
+                spool.close()
+            flights_done += b1 - b0
+            bar.set_description(f"flights {flights_done}/{s.num_flights}")
+            manifest["shards"] = [shard_recs[k] for k in sorted(shard_recs)]
+            write_json_atomic(out / "manifest.json", manifest)  # journal: a rerun resumes from here
+    finally:
+        bar.close()
+        shutil.rmtree(tmp_root, ignore_errors=True)
+
+    _overview(out, region, trajs, manifest["flights"])
+    crashed = sum(f["crashed"] for f in manifest["flights"])
+    manifest["summary"] = {
+        "flights": s.num_flights, "rows": total_rows, "crashed_flights": crashed,
+        "tracking_rms_m_median": float(np.median([f["tracking_rms_m"] for f in manifest["flights"]])),
+        "wall_time_s": round(time.time() - t_start, 2), "jax_backend": jax.default_backend(),
+    }
+    manifest["shards"] = [shard_recs[k] for k in sorted(shard_recs)]
+    manifest["complete"] = True
+    write_json_atomic(out / "manifest.json", manifest)
+    return out
+
+
+def _restore_flight_results(manifest, done, names, b0, b1):
+    """Per-flight results of shards an earlier run completed (kept in their shard records)."""
+    by_id = {}
+    for n in names:
+        for fr in done[n].get("flight_results", []):
+            by_id[fr["flight_id"]] = fr
+    for f in manifest["flights"][b0:b1]:
+        f.update({k: v for k, v in by_id[f["flight_id"]].items() if k != "flight_id"})
+
+
+def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, flight_recs, crash_t):
+    parts = {k: [] for k in _SPOOL if k not in _INTERNAL}
+    extra = {"timestamp": [], "flight_id": []}
+    results = []
+    for j, i in enumerate(range(i0, i1)):
+        n = int(n_rows[j])
+        for k in parts:
+            parts[k].append(spool.flight(k, i, n))
+        extra["timestamp"].append(np.arange(n, dtype=np.float64) / s.row_rate_hz)
+        extra["flight_id"].append(np.full(n, ids[j], np.int64))
+        crashed = spool.flight("crashed", i, n)
+        ok = ~crashed
+        err = np.sqrt(sum((spool.flight(a, i, n) - spool.flight(r, i, n)) ** 2
+                          for a, r in [("tx", "ref_x"), ("ty", "ref_y"), ("tz", "ref_z")]))
+        res = {
+            "flight_id": int(ids[j]), "rows": n, "crashed": bool(crashed.any()),
+            "crash_time_s": float(crash_t[j]) if crashed.any() and np.isfinite(crash_t[j]) else None,
+            "crash_position": ([float(spool.flight(a, i, n)[np.argmax(crashed)]) for a in ("tx", "ty", "tz")]
+                               if crashed.any() else None),
+            "tracking_rms_m": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
+            "tracking_max_m": float(err[ok].max()) if ok.any() else None,
+            "shard": name,
+        }
+        flight_recs[j].update({k: v for k, v in res.items() if k != "flight_id"})
+        results.append(res)
+    columns = {k: np.concatenate(v) for k, v in {**parts, **extra}.items()}
+    lon, lat = region.frame.to_wgs84(columns["tx"], columns["ty"])
+    columns["gt_latitude"], columns["gt_longitude"] = lat, lon
+    columns["gt_amsl"] = columns["tz"]
+    rec = write_shard(out / name, columns, {"seed": s.seed, "flight_ids": [int(x) for x in ids]}, s.compression)
+    return {"path": name, "rows": rec["rows"], "sha256": rec["sha256"], "seed": s.seed,
+            "flight_ids": [int(x) for x in ids], "flight_results": results}
+
+
+def _overview(out, region, trajs, flights):
+    paths, kinds, crashed = [], [], []
+    pos = jax.jit(jax.vmap(jax.vmap(position, in_axes=(None, 0)), in_axes=(0, 0)))
+    t = np.stack([np.linspace(0, f["duration"] if not f["crashed"] else (f["crash_time_s"] or f["duration"]), 400)
+                  for f in flights]).astype(np.float32)
+    p = np.asarray(pos(jax.tree_util.tree_map(jnp.asarray, trajs), jnp.asarray(t)))
+    for i, f in enumerate(flights):
+        paths.append((p[i, :, 0], p[i, :, 1]))
+        kinds.append(f["type"])
+        crashed.append(f["crashed"])
+    draw_overview(out / "region" / "overview.png", region.ortho_rgb, region.ortho_grid, paths, kinds, crashed)

@@ -1,0 +1,117 @@
+"""Batched flight simulation: MJX physics under the tracking controller, scanned over time.
+
+Written for one flight (:func:`flight_step`, :func:`init_flight`) and ``vmap``ped over flights; a
+time chunk of rows is one ``lax.scan`` (rows) of a ``fori_loop`` (physics steps per row), jitted
+once and reused for every chunk and every batch of the same size, so memory is bounded by
+(batch × chunk rows), not by the dataset.
+
+Row r holds the state at t = r / row_rate_hz (row 0 is the initial state). A flight whose
+collision sphere touches the terrain is marked crashed from that physics step on: its motors stop;
+with MJX terrain contact the physics goes on (it lies on the ground), with the height-query crash
+check the body is frozen where it touched (nothing else would hold it up).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from rfodg_jax._mjx import mjx
+
+from rfodg_jax.controller import ControllerParams, control, desired_attitude, feedforward_force, quat_to_rot, rot_to_quat
+from rfodg_jax.heightfield import Heightfield, height_at
+from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.trajectories import reference
+
+
+@pytree_dataclass
+class FlightState:
+    data: mjx.Data
+    crashed: jnp.ndarray  # bool
+    crash_time_s: jnp.ndarray  # float32, NaN until the first touch
+
+
+def init_flight(model: mjx.Model, cp: ControllerParams, traj) -> FlightState:
+    """A flight on its reference at t = 0: position, velocity, attitude and body rates of the
+    reference, motors already at their feed-forward thrusts (no start-up transient)."""
+    ref = reference(traj, jnp.float32(0.0))
+    Rd, Wd = desired_attitude(cp, ref, feedforward_force(cp, ref))
+    d = mjx.make_data(model)
+    qpos = d.qpos.at[0:3].set(ref.p_m).at[3:7].set(rot_to_quat(Rd))
+    qvel = d.qvel.at[0:3].set(ref.v_mps).at[3:6].set(Wd)
+    u0 = control(cp, ref, ref.p_m, rot_to_quat(Rd), ref.v_mps, Wd)
+    act = u0[: model.na] if model.na else d.act
+    d = d.replace(qpos=qpos, qvel=qvel, ctrl=u0, act=act)
+    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32))
+
+
+def euler_zyx(R):
+    """(roll, pitch, yaw) in rad, Z-Y-X intrinsic, of a body→world rotation matrix."""
+    roll = jnp.arctan2(R[2, 1], R[2, 2])
+    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(R[1, 0], R[0, 0])
+    return jnp.stack([roll, pitch, yaw])
+
+
+def flight_step(model, hf: Heightfield, cp: ControllerParams, traj, state: FlightState, step_index,
+                terrain_contact: bool, collision_radius_m, touch_tolerance_m) -> FlightState:
+    """Advance one flight by one physics step (from t = step_index · dt)."""
+    dt = model.opt.timestep
+    t = step_index.astype(jnp.float32) * dt
+    d = state.data
+    ref = reference(traj, t)
+    u = control(cp, ref, d.qpos[0:3], d.qpos[3:7], d.qvel[0:3], d.qvel[3:6])
+    u = jnp.where(state.crashed, 0.0, u)
+    new = mjx.step(model, d.replace(ctrl=u))
+    if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
+        new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos),
+                          qvel=jnp.where(state.crashed, 0.0, new.qvel))
+    ground = height_at(hf, new.qpos[0], new.qpos[1])
+    touch = new.qpos[2] - collision_radius_m <= ground + touch_tolerance_m
+    newly = touch & ~state.crashed
+    if not terrain_contact:
+        new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
+    crash_time = jnp.where(newly, t + dt, state.crash_time_s)
+    return FlightState(new, state.crashed | touch, crash_time)
+
+
+def flight_row(hf: Heightfield, traj, state: FlightState, t_s) -> dict:
+    """The ground-truth quantities of one row (float32), keyed by name."""
+    d = state.data
+    R = quat_to_rot(d.qpos[3:7])
+    ref = reference(traj, t_s)
+    return {
+        "pos_m": d.qpos[0:3],
+        "quat_wxyz": d.qpos[3:7],
+        "vel_mps": d.qvel[0:3],  # free joint: linear velocity in the world frame
+        "omega_radps": d.qvel[3:6],  # free joint: angular velocity in the body frame
+        "rpy_rad": euler_zyx(R),
+        "terrain_m": height_at(hf, d.qpos[0], d.qpos[1]),
+        "crashed": state.crashed,
+        "ref_pos_m": ref.p_m,
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("n_rows", "substeps", "terrain_contact"))
+def simulate_chunk(model, hf, cp, trajs, states, row0, *, n_rows: int, substeps: int, terrain_contact: bool,
+                   collision_radius_m, touch_tolerance_m):
+    """Simulate ``n_rows`` rows of a batch from row ``row0``.
+
+    Returns (states, rows) with rows[name] shaped (n_rows, batch, ...)."""
+    dt = model.opt.timestep
+    step = functools.partial(flight_step, model, hf, cp, terrain_contact=terrain_contact,
+                             collision_radius_m=collision_radius_m, touch_tolerance_m=touch_tolerance_m)
+    vstep = jax.vmap(step, in_axes=(0, 0, None))
+    vrow = jax.vmap(flight_row, in_axes=(None, 0, 0, None))
+
+    def one_row(states, r):
+        k0 = r * substeps
+        rows = vrow(hf, trajs, states, k0.astype(jnp.float32) * dt)
+        states = jax.lax.fori_loop(0, substeps, lambda i, s: vstep(trajs, s, k0 + i), states)
+        return states, rows
+
+    return jax.lax.scan(one_row, states, row0 + jnp.arange(n_rows, dtype=jnp.int32))
+
+
+init_flights = jax.jit(jax.vmap(init_flight, in_axes=(None, None, 0)))
