@@ -48,7 +48,7 @@ class PlacementConfig:
     @classmethod
     def from_cfg(cls, t) -> "PlacementConfig":
         def rng(name, lo_ok, strict=True):
-            v = t.get(name)
+            v = t.get(name, getattr(cls, name))
             try:
                 lo, hi = (float(v[0]), float(v[1])) if not isinstance(v, (int, float)) else (float(v), float(v))
             except (TypeError, IndexError, ValueError):
@@ -68,13 +68,13 @@ class PlacementConfig:
                 raise ConfigError(f"trajectory.types: unknown type {k!r}; choose from {sorted(KIND_IDS)}")
         if not types:
             raise ConfigError("trajectory.types is empty")
-        tilt = rng("tilt_deg", 0.0, strict=False)
+        radius, speed, tilt = rng("radius_m", 0.0), rng("speed_mps", 0.0), rng("tilt_deg", 0.0, strict=False)
         if tilt[1] >= 90.0:
             raise ConfigError(f"trajectory.tilt_deg must stay below 90°, got {list(tilt)}")
         cfg = cls(
             types=types,
-            radius_m=rng("radius_m", 0.0),
-            speed_mps=rng("speed_mps", 0.0),
+            radius_m=radius,
+            speed_mps=speed,
             tilt_deg=tilt,
             heading_deg=rng("heading_deg", -1e9),
             clearance_m=rng("clearance_m", 0.0, strict=False),

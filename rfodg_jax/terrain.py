@@ -163,13 +163,13 @@ def world_grid_for(crs, transform: Affine, width: int, height: int, resolution_m
     """
     from rasterio.warp import transform as warp_transform
 
-    left, top = transform * (0, 0)
-    right, bottom = transform * (width, height)
+    left, top = transform @ (0, 0)
+    right, bottom = transform @ (width, height)
     frame = world_frame_for(crs, (min(left, right), min(top, bottom), max(left, right), max(top, bottom)))
     dst = frame.crs
 
     def to_world(cols, rows):
-        xs, ys = transform * (np.asarray(cols, float) + 0.5, np.asarray(rows, float) + 0.5)
+        xs, ys = transform @ (np.asarray(cols, float) + 0.5, np.asarray(rows, float) + 0.5)
         wx, wy = warp_transform(crs, dst, np.atleast_1d(xs).tolist(), np.atleast_1d(ys).tolist())
         return np.asarray(wx), np.asarray(wy)
 

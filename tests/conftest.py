@@ -1,0 +1,113 @@
+"""Shared fixtures. Compiled JAX/MJX functions are shared per session: compilation is the cost."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+from rasterio.transform import from_origin
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("RFODG_SHARED_DATA", REPO.parent / "shared" / "data"))
+TAIF_DEM = SHARED_DATA / "dem" / "taif1_srtm1_epsg4326.tif"
+MISSIONS = SHARED_DATA / "missions"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _cache_dir(tmp_path_factory):
+    """The default region is generated once per test session into a private cache, so tests
+    exercise the generator and never touch the user's ~/.cache."""
+    if "RFODG_TEST_CACHE_DIR" in os.environ:
+        os.environ["RFODG_CACHE_DIR"] = os.environ["RFODG_TEST_CACHE_DIR"]
+    else:
+        os.environ["RFODG_CACHE_DIR"] = str(tmp_path_factory.mktemp("rfodg_cache"))
+    yield
+
+
+@pytest.fixture
+def taif_dem():
+    if not TAIF_DEM.exists():
+        pytest.skip(f"real Taif SRTM DEM not found at {TAIF_DEM} (set RFODG_SHARED_DATA to the shared data folder)")
+    return TAIF_DEM
+
+
+def write_tif(path, data, crs="EPSG:4326", transform=None, nodata=None, dtype=None):
+    """Write a small real GeoTIFF: data (H, W) or (bands, H, W)."""
+    arr = np.asarray(data)
+    if arr.ndim == 2:
+        arr = arr[None]
+    dtype = dtype or arr.dtype.name
+    transform = transform or from_origin(40.0, 21.3, 1 / 3600, 1 / 3600)
+    profile = dict(driver="GTiff", width=arr.shape[2], height=arr.shape[1], count=arr.shape[0], dtype=dtype,
+                   transform=transform, nodata=nodata)
+    if crs is not None:
+        profile["crs"] = crs
+    with rasterio.open(path, "w", **profile) as ds:
+        ds.write(arr.astype(dtype))
+    return Path(path)
+
+
+def hills(h, w, base=800.0, amp=120.0, seed=0):
+    """Smooth synthetic hills (H, W) for small test DEMs."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    rng = np.random.default_rng(seed)
+    z = np.full((h, w), base)
+    for _ in range(6):
+        cx, cy, s, a = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(4, 12), rng.uniform(-0.5, 1.0)
+        z += amp * a * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))
+    return z.astype(np.float32)
+
+
+@pytest.fixture(scope="session")
+def default_region():
+    """(dem path, ortho path) of the embedded default region, generated once per session."""
+    from rfodg_jax.default_region import ensure_default_region
+
+    return ensure_default_region()
+
+
+@pytest.fixture(scope="session")
+def sim(tmp_path_factory):
+    """A small hilly region (real GeoTIFF in UTM), its MJX model and controller, shared by the
+    physics tests so the rollout compiles once."""
+    from rfodg_jax import controller, quadrotor, terrain
+
+    d = tmp_path_factory.mktemp("sim_terrain")
+    z = hills(80, 120, base=900.0, amp=150.0, seed=3)
+    dem = write_tif(d / "hills_utm.tif", z, crs="EPSG:32637", transform=from_origin(500000.0, 2360000.0, 25.0, 25.0))
+    region = terrain.load_region(dem)
+    hf = region.heightfield()
+    vp = quadrotor.QuadrotorParams()
+    geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m), float(hf.dy_m))
+    mj, model = quadrotor.build_model(vp, geo, 0.005, False)
+    cp = controller.make_params(vp, controller.ControllerConfig())
+    return {"region": region, "hf": hf, "vehicle": vp, "geo": geo, "mj": mj, "model": model, "cp": cp, "dem": dem}
+
+
+BATCH = 8
+CHUNK = 400
+
+
+def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None):
+    """Fly a batch of BATCH trajectories for ``seconds`` at 200 Hz; returns rows as NumPy (T, B, ...)."""
+    import jax
+    import jax.numpy as jnp
+
+    from rfodg_jax import rollout
+
+    model = sim["model"] if model is None else model
+    trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
+    states = rollout.init_flights(model, sim["cp"], trajs)
+    n = int(round(seconds * 200)) + 1
+    out = []
+    for r0 in range(0, n, CHUNK):
+        states, rows = rollout.simulate_chunk(
+            model, sim["hf"], sim["cp"], trajs, states, jnp.int32(r0), n_rows=CHUNK, substeps=1,
+            terrain_contact=terrain_contact, collision_radius_m=sim["vehicle"].collision_radius_m,
+            touch_tolerance_m=0.05 if terrain_contact else 0.0)
+        out.append(jax.tree_util.tree_map(np.asarray, rows))
+    rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *out)
+    return rows, jax.tree_util.tree_map(np.asarray, states)

@@ -1,0 +1,70 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from rfodg_jax.errors import ConfigError, PlacementError
+from rfodg_jax.heightfield import height_at
+from rfodg_jax.placement import PlacementConfig, place_flights
+from rfodg_jax.trajectories import position
+
+CFG = PlacementConfig(radius_m=(40.0, 120.0), speed_mps=(3.0, 7.0), clearance_m=(30.0, 50.0), margin_m=60.0,
+                      max_attempts=64)
+
+
+def test_placed_flights_keep_clearance_and_stay_inside(sim):
+    hf = sim["hf"]
+    trajs, info = place_flights(7, np.arange(24), hf, CFG)
+    t = np.linspace(0, 1, 2000, dtype=np.float32)
+    x0, y0, x1, y1 = hf.bounds_m()
+    for i in range(24):
+        tr = jax.tree_util.tree_map(lambda a: jnp.asarray(a[i]), trajs)
+        p = np.asarray(jax.vmap(lambda s: position(tr, s))(jnp.asarray(t * 2 * np.pi / float(tr.omega_radps))))
+        ground = np.asarray(height_at(hf, jnp.asarray(p[:, 0]), jnp.asarray(p[:, 1])))
+        agl = p[:, 2] - ground
+        # Dense check (2000 points, not the 256 used to place): within a metre of the drawn clearance.
+        assert agl.min() >= info["clearance_m"][i] - 1.0
+        assert CFG.clearance_m[0] - 1.0 <= agl.min()
+        assert agl.mean() <= CFG.max_mean_agl_m + 1.0
+        assert p[:, 0].min() >= x0 + CFG.margin_m - 1 and p[:, 0].max() <= x1 - CFG.margin_m + 1
+        assert p[:, 1].min() >= y0 + CFG.margin_m - 1 and p[:, 1].max() <= y1 - CFG.margin_m + 1
+        r, w = float(tr.radius_m), float(tr.omega_radps)
+        assert CFG.radius_m[0] <= r <= CFG.radius_m[1] and CFG.speed_mps[0] - 1e-4 <= r * w <= CFG.speed_mps[1] + 1e-4
+        np.testing.assert_allclose(p[0], np.asarray(tr.center_m) + r * np.asarray(tr.v1), atol=1e-2)  # c + r·v1
+
+
+def test_flight_parameters_depend_on_seed_and_id_only(sim):
+    a, _ = place_flights(3, np.arange(10), sim["hf"], CFG)
+    b, _ = place_flights(3, np.array([5, 6, 7]), sim["hf"], CFG)
+    c, _ = place_flights(4, np.array([5, 6, 7]), sim["hf"], CFG)
+    np.testing.assert_array_equal(a.center_m[5:8], b.center_m)
+    np.testing.assert_array_equal(a.radius_m[5:8], b.radius_m)
+    assert not np.array_equal(b.radius_m, c.radius_m)
+
+
+def test_region_too_small_for_radius_is_a_clear_error(sim):
+    cfg = dataclasses.replace(CFG, radius_m=(2000.0, 3000.0), speed_mps=(5.0, 6.0))
+    with pytest.raises(PlacementError) as e:
+        place_flights(0, np.arange(4), sim["hf"], cfg)
+    msg = str(e.value)
+    assert "could not place 4 of 4 flights" in msg and "inside the region" in msg and "radius_m [2000.0, 3000.0]" in msg
+
+
+@pytest.mark.parametrize("key,value,expect", [
+    ("radius_m", [0.0, 100.0], "must be > 0"),
+    ("radius_m", [-5.0, 10.0], "must be > 0"),
+    ("radius_m", [float("nan"), 10.0], "finite"),
+    ("speed_mps", [0.0, 0.0], "must be > 0"),
+    ("speed_mps", [5.0, float("nan")], "finite"),
+    ("speed_mps", [8.0, 4.0], "above high"),
+    ("tilt_deg", [0.0, 95.0], "below 90"),
+    ("types", ["circle", "spiral"], "unknown type"),
+])
+def test_bad_trajectory_values_are_refused(key, value, expect):
+    t = OmegaConf.create({key: value})
+    with pytest.raises(ConfigError) as e:
+        PlacementConfig.from_cfg(t)
+    assert f"trajectory.{key}" in str(e.value) and expect in str(e.value)

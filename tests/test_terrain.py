@@ -1,0 +1,162 @@
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+import rasterio
+from conftest import hills, write_tif
+from rasterio.transform import from_origin
+
+from rfodg_jax import default_region, terrain
+from rfodg_jax.errors import TerrainError
+from rfodg_jax.heightfield import height_at
+
+
+def test_taif_heights_match_rasterio_sampling(taif_dem):
+    """h(x, y) of the world-frame grid against rasterio's own sampling of the source DEM at its
+    pixel centres (where the sampled value is exact). Resampling a 1" grid (28.8 × 30.9 m) onto a
+    28.8 m transverse-Mercator grid costs, on this steep escarpment (683-2334 m), about 0.6 m
+    median, 1.8 m RMSE, 7 m at the 99th percentile (README, "Terrain")."""
+    region = terrain.load_region(taif_dem)
+    hf = region.heightfield()
+    rng = np.random.default_rng(0)
+    with rasterio.open(taif_dem) as ds:
+        rows, cols = rng.integers(2, ds.height - 2, 4000), rng.integers(2, ds.width - 2, 4000)
+        lon, lat = ds.xy(rows, cols)
+        truth = np.array([v[0] for v in ds.sample(zip(lon, lat))], np.float64)
+    x, y = region.frame.from_wgs84(lon, lat)
+    x0, y0, x1, y1 = hf.bounds_m()
+    ok = (x > x0 + 30) & (x < x1 - 30) & (y > y0 + 30) & (y < y1 - 30)
+    assert ok.sum() > 3000
+    h = np.asarray(height_at(hf, jnp.asarray(x[ok], jnp.float32), jnp.asarray(y[ok], jnp.float32)))
+    err = np.abs(h - truth[ok])
+    assert np.median(err) < 1.5
+    assert np.sqrt(np.mean(err**2)) < 3.0
+    assert np.percentile(err, 99) < 12.0
+    assert region.frame.crs.is_projected and region.grid.res_m == pytest.approx(28.8)
+    assert abs(region.frame.origin_lon - 40.2247) < 1e-3 and abs(region.frame.origin_lat - 21.2861) < 1e-3
+
+
+def test_projected_float_dem_with_holes_is_filled_and_counted(tmp_path):
+    z = hills(60, 80, seed=1)
+    z[20:24, 30:35] = np.nan  # a void
+    z[40, 10] = -9999.0  # a nodata pixel
+    dem = write_tif(tmp_path / "utm.tif", z, crs="EPSG:32637", transform=from_origin(500000, 2350000, 20, 20),
+                    nodata=-9999.0)
+    region = terrain.load_region(dem)
+    assert region.nodata_filled == 4 * 5 + 1
+    assert np.isfinite(region.dem_m).all()
+    assert region.grid.res_m == pytest.approx(20.0)
+    # Filled values lie within the range of their surroundings.
+    assert region.dem_m.min() >= np.nanmin(np.where(z == -9999, np.nan, z)) - 1
+    assert region.source_ortho is None and region.ortho_rgb.dtype == np.uint8  # shaded relief
+
+
+def test_int_dem_in_other_units_of_pixel(tmp_path):
+    z = (hills(40, 50) * 1).astype(np.int16)
+    dem = write_tif(tmp_path / "int.tif", z, nodata=-32768)
+    region = terrain.load_region(dem, resolution_m=15.0)
+    assert region.grid.res_m == 15.0
+    assert abs(float(region.dem_m.mean()) - float(z.mean())) < 5
+
+
+def test_ortho_in_another_crs_lands_on_the_right_pixels(tmp_path):
+    """A white square painted at a known lon/lat in an EPSG:4326 orthophoto appears at that
+    place of the world-frame ortho."""
+    dem = write_tif(tmp_path / "dem.tif", hills(60, 90), transform=from_origin(40.0, 21.3, 1 / 3600, 1 / 3600))
+    W, H = 900, 600  # 0.1" pixels ≈ 3 m
+    rgb = np.full((3, H, W), 60, np.uint8)
+    rgb[:, 300:320, 450:470] = 255
+    ot = from_origin(40.0, 21.3, 0.1 / 3600, 0.1 / 3600)
+    ortho = write_tif(tmp_path / "ortho.tif", rgb, transform=ot)
+    region = terrain.load_region(dem, ortho, ortho_resolution_m=3.0)
+    lon, lat = ot @ (460, 310)  # centre of the square
+    x, y = region.frame.from_wgs84([lon], [lat])
+    g = region.ortho_grid
+    col, row = ~g.transform @ (x[0], y[0])
+    assert region.ortho_rgb[int(row), int(col)].min() > 200
+    bright = np.argwhere(region.ortho_rgb[..., 0] > 200)
+    cy, cx = bright.mean(axis=0) + 0.5
+    assert abs(cx - col) < 1.0 and abs(cy - row) < 1.0  # within one pixel
+    assert region.ortho_coverage > 0.99
+
+
+def test_region_files_are_geotiffs_in_the_world_crs(tmp_path):
+    dem = write_tif(tmp_path / "dem.tif", hills(30, 40))
+    region = terrain.load_region(dem)
+    files = terrain.write_region(region, tmp_path / "out" / "region")
+    with rasterio.open(tmp_path / "out" / files["dem"]) as ds:
+        assert ds.crs == region.frame.crs and ds.count == 1 and ds.dtypes[0] == "float32"
+        np.testing.assert_allclose(ds.read(1), region.dem_m)
+        assert ds.transform.almost_equals(region.grid.transform)
+    with rasterio.open(tmp_path / "out" / files["ortho"]) as ds:
+        assert ds.crs == region.frame.crs and ds.count == 3
+
+
+@pytest.mark.parametrize("case", ["missing", "no_crs", "all_nodata", "bands", "not_raster"])
+def test_bad_dem_is_refused_with_the_file_named(tmp_path, case):
+    p = tmp_path / f"{case}.tif"
+    if case == "no_crs":
+        write_tif(p, hills(10, 10), crs=None)
+    elif case == "all_nodata":
+        write_tif(p, np.full((10, 10), -32768, np.int16), nodata=-32768)
+    elif case == "bands":
+        write_tif(p, np.stack([hills(10, 10)] * 3))
+    elif case == "not_raster":
+        p.write_text("this is not a GeoTIFF")
+    with pytest.raises(TerrainError) as e:
+        terrain.load_region(p)
+    msg = str(e.value)
+    assert str(p) in msg
+    assert {"missing": "not found", "no_crs": "no coordinate reference system", "all_nodata": "nodata",
+            "bands": "3 bands", "not_raster": "not a raster"}[case] in msg
+
+
+def test_heightfield_matches_mujoco_ray_on_grid_lines(sim):
+    """The MJX heightfield and the JAX height query describe the same surface: MuJoCo's mj_ray
+    hits the hfield at h(x, y) at grid nodes and along grid lines (inside a cell MuJoCo's two
+    triangles and the bilinear patch differ by at most a quarter of the cell's twist)."""
+    hf, mj = sim["hf"], sim["mj"]
+    data = mujoco.MjData(mj)
+    mujoco.mj_forward(mj, data)
+    z = np.asarray(hf.z_m)
+    rng = np.random.default_rng(1)
+    ny, nx = z.shape
+    errs = []
+    for _ in range(300):
+        i, j = rng.integers(1, nx - 2), rng.integers(1, ny - 2)
+        fu = rng.uniform(0, 1) if rng.uniform() < 0.5 else 0.0  # along a grid row, or at a node
+        x = float(hf.x0_m) + (i + fu) * float(hf.dx_m)
+        y = float(hf.y0_m) + j * float(hf.dy_m)
+        geomid = np.zeros(1, np.int32)
+        dist = mujoco.mj_ray(mj, data, np.array([x, y, 5000.0]), np.array([0, 0, -1.0]), None, 1, -1, geomid)
+        assert dist > 0, "ray missed the terrain"
+        errs.append((5000.0 - dist) - float(height_at(hf, jnp.float32(x), jnp.float32(y))))
+    assert np.max(np.abs(errs)) < 2e-2  # float32 heights of ~1000 m
+
+
+def test_default_region_mimics_the_paper_region(default_region):
+    dem, ortho = default_region
+    with rasterio.open(dem) as ds:
+        assert ds.crs.to_epsg() == 4326 and ds.shape == (155, 415) and ds.dtypes[0] == "int16"
+        assert ds.transform.c == pytest.approx(40.1671) and ds.transform.f == pytest.approx(21.3076)
+        assert ds.transform.a == pytest.approx(0.000277778)
+        z = ds.read(1, masked=True)
+        assert 0 < z.mask.sum() < 500  # a few SRTM-like voids
+        assert 700 <= z.min() <= 800 and 1050 <= z.max() <= 1300
+    with rasterio.open(ortho) as ds:
+        assert ds.count == 3 and ds.res[0] <= 1.0
+    region = terrain.load_region(dem, ortho)
+    assert region.ortho_file == str(ortho)  # already on the world grid: used as is
+    assert region.nodata_filled == int(z.mask.sum())
+    # Texture: strong local contrast at the metre scale, as SIFT needs.
+    patch = region.ortho_rgb[2000:2256, 6000:6256].astype(np.float32).mean(-1)
+    assert np.std(np.diff(patch, axis=1)) > 8
+
+
+def test_default_region_is_deterministic():
+    np.testing.assert_array_equal(default_region.synthetic_dem(), default_region.synthetic_dem())
+    dem = default_region.synthetic_dem()[:20, :30].astype(np.float32)
+    a = default_region.synthetic_ortho(dem, 28.8, 8)
+    b = default_region.synthetic_ortho(dem, 28.8, 8)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (160, 240, 3)
