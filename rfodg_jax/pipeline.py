@@ -8,6 +8,7 @@ values, terrain files, placement, the output folder) runs before the first byte 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -144,8 +145,11 @@ class Settings:
 # Output folder
 
 
-def check_output_writable(out: Path) -> None:
-    """Fail early, before any work, if ``out`` cannot be created or written."""
+def inspect_output(out: Path, fp: str, overwrite: bool) -> tuple[dict, bool]:
+    """Check ``out`` before any work, writing nothing.
+
+    Returns ({shard path: record} of shards an earlier run with the same fingerprint completed and
+    that still check out, whether the old dataset there must be replaced)."""
     p = out
     while not p.exists():
         p = p.parent
@@ -153,27 +157,15 @@ def check_output_writable(out: Path) -> None:
         raise OutputError(f"output.dir {out}: {p} exists and is not a folder")
     if not os.access(p, os.W_OK | os.X_OK):
         raise OutputError(f"output.dir {out}: no permission to write in {p}")
-
-
-def prepare_output(out: Path, fp: str, overwrite: bool) -> dict:
-    """Create ``out`` or take up an earlier run there. Returns {shard path: record} of shards
-    that an earlier run with the same fingerprint completed and that still check out."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".rfodg-write-probe"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise OutputError(f"output.dir {out} cannot be written: {e.strerror or e}") from None
+    if p != out:
+        return {}, False
     man_path = out / "manifest.json"
     if not man_path.exists():
-        stray = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+        stray = [q.name for q in out.iterdir() if not q.name.startswith(".")]
         if stray and not overwrite:
             raise OutputError(f"output.dir {out} is not empty and holds no rfodg dataset ({', '.join(stray[:5])}); "
                               "choose a new folder or set output.overwrite=true")
-        return {}
-    import json
-
+        return {}, False
     try:
         old = json.loads(man_path.read_text())
     except (OSError, ValueError) as e:
@@ -182,16 +174,36 @@ def prepare_output(out: Path, fp: str, overwrite: bool) -> dict:
         if not overwrite:
             raise OutputError(f"output.dir {out} holds a dataset made with a different config or engine version; "
                               "choose another output.dir or set output.overwrite=true to replace it")
-        for name in ("shards", "region", "data_recordings"):
-            shutil.rmtree(out / name, ignore_errors=True)
-        man_path.unlink()
-        return {}
+        return {}, True
     done = {}
     for rec in old.get("shards", []):
-        p = out / rec["path"]
-        if p.exists() and sha256_of(p) == rec["sha256"]:
+        q = out / rec["path"]
+        if q.exists() and sha256_of(q) == rec["sha256"]:
             done[rec["path"]] = rec
-    return done
+    if old.get("complete") and len(done) == len(old.get("shards", [])) and all(
+            (out / old["region"][k]).exists() for k in ("dem", "ortho", "overview")):
+        raise _AlreadyComplete()
+    return done, False
+
+
+class _AlreadyComplete(Exception):
+    """The dataset in output.dir is complete, every shard checks out: nothing to do."""
+
+
+def claim_output(out: Path, replace: bool) -> None:
+    """Create ``out`` (or clear the dataset being replaced in it) once all checks have passed."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".rfodg-write-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise OutputError(f"output.dir {out} cannot be written: {e.strerror or e}") from None
+    if replace:  # only what a dataset consists of: never a blanket delete of the user's folder
+        (out / "manifest.json").unlink(missing_ok=True)
+        for name in ("shards", "region", "data_recordings"):
+            shutil.rmtree(out / name, ignore_errors=True)
+    (out / "shards").mkdir(exist_ok=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -221,7 +233,12 @@ def generate(cfg: DictConfig) -> Path:
     t_start = time.time()
     s = Settings.from_cfg(cfg)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True)
-    check_output_writable(s.out_dir)
+    fp = mf.fingerprint(cfg_dict)
+    try:
+        done, replace = inspect_output(s.out_dir, fp, s.overwrite)
+    except _AlreadyComplete:
+        log.info("%s already holds this dataset, complete and checked (sha256): nothing to do", s.out_dir)
+        return s.out_dir
 
     region = load_terrain(cfg)
     hf = region.heightfield()
@@ -236,10 +253,8 @@ def generate(cfg: DictConfig) -> Path:
     log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
              s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
 
-    fp = mf.fingerprint(cfg_dict)
-    done = prepare_output(s.out_dir, fp, s.overwrite)
+    claim_output(s.out_dir, replace)
     out = s.out_dir
-    (out / "shards").mkdir(exist_ok=True)
     tmp_root = out / f".tmp-{os.getpid()}"
 
     region_files = terrain.write_region(region, out / "region")

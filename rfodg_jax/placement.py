@@ -17,6 +17,7 @@ dropped silently.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -34,8 +35,8 @@ class PlacementConfig:
     """Ranges are [low, high] and drawn uniformly per flight. Units in the names."""
 
     types: tuple = ("circle", "lemniscate")
-    radius_m: tuple = (60.0, 250.0)
-    speed_mps: tuple = (3.0, 8.0)  # r·ω
+    radius_m: tuple = (40.0, 150.0)
+    speed_mps: tuple = (3.0, 6.0)  # r·ω
     tilt_deg: tuple = (0.0, 15.0)  # angle of n from vertical
     heading_deg: tuple = (0.0, 360.0)  # turn of v1 about n
     clearance_m: tuple = (40.0, 70.0)  # minimum height above terrain along the path
@@ -144,9 +145,15 @@ def _place_one(key, hf, cfg):
             jax.tree_util.tree_map(pick, info))
 
 
-def flight_key(seed: int, flight_id):
+def flight_key(seed, flight_id):
     """The PRNG key of one flight: fold_in(PRNGKey(seed), flight_id)."""
     return jax.random.fold_in(jax.random.PRNGKey(seed), flight_id)
+
+
+@functools.lru_cache(maxsize=8)
+def _placer(cfg: PlacementConfig):
+    """The jitted batch placer for one config (compiled once per config and terrain shape)."""
+    return jax.jit(jax.vmap(lambda seed, fid, hf: _place_one(flight_key(seed, fid), hf, cfg), in_axes=(None, 0, None)))
 
 
 def place_flights(seed: int, flight_ids, hf: Heightfield, cfg: PlacementConfig, chunk: int = 1024):
@@ -154,12 +161,12 @@ def place_flights(seed: int, flight_ids, hf: Heightfield, cfg: PlacementConfig, 
 
     Raises PlacementError naming how many flights failed and the constraint that failed most."""
     flight_ids = np.asarray(flight_ids, np.int64)
-    fn = jax.jit(jax.vmap(lambda fid: _place_one(jax.random.fold_in(jax.random.PRNGKey(seed), fid), hf, cfg)))
+    fn = _placer(cfg)
     outs = []
     for s in range(0, len(flight_ids), chunk):
         ids = flight_ids[s : s + chunk]
         pad = chunk - len(ids) if len(flight_ids) > chunk else 0
-        res = fn(jnp.asarray(np.concatenate([ids, np.repeat(ids[-1:], pad)]), jnp.uint32))
+        res = fn(jnp.uint32(seed), jnp.asarray(np.concatenate([ids, np.repeat(ids[-1:], pad)]), jnp.uint32), hf)
         outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(ids)], res))
     trajs, ok, checks, info = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
     if not ok.all():

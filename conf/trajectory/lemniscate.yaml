@@ -3,4 +3,4 @@ defaults:
   - _self_
 name: lemniscate
 types: [lemniscate]
-speed_mps: [2.0, 5.0]  # peak speed ≈ 2 r·ω
+speed_mps: [3.0, 6.0]  # peak speed ≈ 2 r·ω

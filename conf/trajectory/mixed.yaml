@@ -5,8 +5,8 @@ num_flights: 64
 first_flight_id: 0            # flight ids are first_flight_id .. first_flight_id + num_flights - 1
 duration_s: 60.0              # per flight; or set loops (and duration_s: null)
 loops: null                   # number of full loops (2π/ω each) per flight
-radius_m: [60.0, 250.0]       # r
-speed_mps: [3.0, 8.0]         # r·ω (a lemniscate peaks at ≈ 2 r·ω)
+radius_m: [40.0, 150.0]       # r
+speed_mps: [3.0, 6.0]         # r·ω (a lemniscate peaks at ≈ 2 r·ω)
 tilt_deg: [0.0, 15.0]         # angle of the normal n from vertical
 heading_deg: [0.0, 360.0]     # turn of v1 about n
 clearance_m: [40.0, 70.0]     # minimum height above terrain along the whole path
