@@ -290,7 +290,7 @@ def generate(cfg: DictConfig) -> Path:
     _, model = quadrotor.build_model(vp, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
     cp = ctl.make_params(vp, s.controller)
 
-    B = min(s.batch_size, -(-s.num_flights // s.flights_per_shard) * s.flights_per_shard)
+    B = min(s.batch_size, s.num_flights)  # batch_size is whole shards, so batches never split a shard
     batches = [(b0, min(b0 + B, s.num_flights)) for b0 in range(0, s.num_flights, B)]
     total_rows = int(n_rows.sum())
     log.info("simulating %d flights in %d batch(es) of %d on %s, %s", s.num_flights, len(batches), B,

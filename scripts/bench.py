@@ -1,0 +1,129 @@
+#!/usr/bin/env python
+"""Throughput benchmarks (not tests): prints a table and writes JSON.
+
+    python scripts/bench.py                              # CPU-sized defaults
+    python scripts/bench.py --batches 1024 16384 65536 --seconds 10 --json bench_results/h100.json
+
+Measures, on the default region, for each batch size:
+  * the physics rollout (MJX + controller + crash check), with terrain contact off (the default)
+    and on: physics steps/s and rows/s, compile time apart, and the real-time factor
+    (simulated flight-seconds per wall second, summed over flights);
+  * optionally (--e2e) the whole job to disk: rows/s written and peak host memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfodg_jax import controller, default_region, placement, quadrotor, rollout, terrain
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}".strip(":") + f" x{jax.device_count()}"
+
+
+def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: float, repeats: int) -> dict:
+    hf = region.heightfield()
+    vp = quadrotor.QuadrotorParams()
+    geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m), float(hf.dy_m))
+    _, model = quadrotor.build_model(vp, geo, 0.005, contact)
+    cp = controller.make_params(vp, controller.ControllerConfig())
+    trajs, _ = placement.place_flights(0, np.arange(batch), hf, placement.PlacementConfig())
+    trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
+    n_rows = int(round(chunk_s * 200))
+    kw = dict(n_rows=n_rows, substeps=1, terrain_contact=contact, collision_radius_m=vp.collision_radius_m,
+              touch_tolerance_m=0.0)
+    states = rollout.init_flights(model, cp, trajs)
+    t0 = time.perf_counter()
+    states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(0), **kw)
+    jax.block_until_ready(rows)
+    compile_s = time.perf_counter() - t0
+    n_chunks = max(1, int(round(seconds / chunk_s)))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for k in range(n_chunks):
+            states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32((k + 1) * n_rows), **kw)
+            host = jax.tree_util.tree_map(np.asarray, rows)  # include the device→host copy
+        times.append(time.perf_counter() - t0)
+    wall = float(np.median(times))
+    steps = batch * n_chunks * n_rows
+    return {"bench": "rollout", "batch": batch, "terrain_contact": contact, "sim_seconds": n_chunks * chunk_s,
+            "compile_s": round(compile_s, 2), "wall_s": round(wall, 3), "steps_per_s": steps / wall,
+            "rows_per_s": steps / wall, "real_time_factor": batch * n_chunks * chunk_s / wall,
+            "row_bytes_to_host": int(sum(x.nbytes for x in jax.tree_util.tree_leaves(host)) / (batch * n_rows))}
+
+
+def bench_e2e(flights: int, seconds: float) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "ds"
+        cmd = [sys.executable, str(Path(__file__).with_name("generate.py")), f"trajectory.num_flights={flights}",
+               f"trajectory.duration_s={seconds}", f"output.dir={out}", "output.progress=false"]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        wall = time.perf_counter() - t0
+        m = json.loads((out / "manifest.json").read_text())
+        size = sum(p.stat().st_size for p in (out / "shards").glob("*.parquet"))
+    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    rows = m["summary"]["rows"]
+    return {"bench": "e2e", "batch": flights, "sim_seconds": seconds, "wall_s": round(wall, 2),
+            "job_s": m["summary"]["wall_time_s"], "rows_per_s": rows / wall, "rows": rows,
+            "shard_bytes_per_row": size / rows, "peak_host_mb": peak_kb / 1024}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batches", type=int, nargs="+", default=[64, 256, 1024])
+    ap.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per timing")
+    ap.add_argument("--chunk-s", type=float, default=5.0)
+    ap.add_argument("--contact", choices=["off", "on", "both"], default="both")
+    ap.add_argument("--contact-max-batch", type=int, default=1 << 30, help="skip contact runs above this batch")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--e2e", type=int, nargs="*", default=[], help="flight counts for end-to-end runs to disk")
+    ap.add_argument("--e2e-seconds", type=float, default=60.0)
+    ap.add_argument("--json", type=Path, default=Path("bench_results") / f"bench-{platform.node()}.json")
+    a = ap.parse_args()
+
+    dem, ortho = default_region.ensure_default_region()
+    region = terrain.load_region(dem, ortho)
+    results = []
+    modes = {"off": [False], "on": [True], "both": [False, True]}[a.contact]
+    for b in a.batches:
+        for contact in modes:
+            if contact and b > a.contact_max_batch:
+                continue
+            r = bench_rollout(region, b, a.seconds, contact, a.chunk_s, a.repeats)
+            results.append(r)
+            print(f"  rollout batch={b:>6} contact={contact!s:5} {r['steps_per_s']:.3g} steps/s "
+                  f"(compile {r['compile_s']} s)", flush=True)
+    for n in a.e2e:
+        r = bench_e2e(n, a.e2e_seconds)
+        results.append(r)
+        print(f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s wall {r['wall_s']} s", flush=True)
+
+    dev = device_name()
+    print(f"\ndevice: {dev}   jax {jax.__version__}   host cores: {len(__import__('os').sched_getaffinity(0))}")
+    print(f"{'bench':8} {'batch':>7} {'contact':>7} {'steps/s':>10} {'rows/s':>10} {'RTF':>9} {'compile s':>9} {'wall s':>7}")
+    for r in results:
+        print(f"{r['bench']:8} {r['batch']:>7} {str(r.get('terrain_contact', '-')):>7} {r.get('steps_per_s', float('nan')):>10.3g} "
+              f"{r['rows_per_s']:>10.3g} {r.get('real_time_factor', float('nan')):>9.3g} {r.get('compile_s', '-')!s:>9} {r['wall_s']:>7}")
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+    a.json.write_text(json.dumps({"device": dev, "jax": jax.__version__, "results": results}, indent=1))
+    print(f"\nwrote {a.json}")
+
+
+if __name__ == "__main__":
+    main()
