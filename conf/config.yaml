@@ -6,6 +6,7 @@ defaults:
   - vehicle: quad_1p5kg
   - controller: se3
   - physics: default
+  - sensors: default
   - output: default
   - override hydra/job_logging: stdout
   - _self_

@@ -14,11 +14,13 @@ PAPER_COLUMNS = [
 
 EXTRA_COLUMNS = [
     "flight_id", "qw", "qx", "qy", "qz", "gt_latitude", "gt_longitude", "gt_amsl", "terrain_elevation",
-    "gt_angular_vel_x", "gt_angular_vel_y", "gt_angular_vel_z", "crashed",
-    "gps_altitude", "baro_pressure", "gps_stamp", "baro_stamp", "lidar_stamp", "depth_name",
+    "gt_angular_vel_x", "gt_angular_vel_y", "gt_angular_vel_z",
+    "gt_linear_acc_x", "gt_linear_acc_y", "gt_linear_acc_z", "crashed",
+    "gps_altitude", "baro_pressure", "imu_stamp", "gps_stamp", "baro_stamp", "lidar_stamp", "depth_name",
 ]
 
-_F64 = {"timestamp", "latitude", "longitude", "gt_latitude", "gt_longitude", "gps_stamp", "baro_stamp", "lidar_stamp"}
+_F64 = {"timestamp", "latitude", "longitude", "gt_latitude", "gt_longitude", "imu_stamp", "gps_stamp", "baro_stamp",
+        "lidar_stamp", "baro_pressure"}
 _TYPES = {"flight_id": pa.int64(), "crashed": pa.bool_(), "image_name": pa.string(), "depth_name": pa.string()}
 
 DESCRIPTIONS = {
@@ -34,6 +36,19 @@ DESCRIPTIONS = {
     "gt_angular_vel_x": "ground-truth angular velocity, body frame (FLU), rad/s",
     "crashed": "true from the physics step the vehicle touched the terrain on",
     "flight_id": "flight number, unique in the dataset",
+    "image_name": "camera frame of this row, relative path; null on rows without a frame",
+    "angular_vel_x": "IMU gyro measurement, body frame (imu_link), rad/s",
+    "linear_acc_x": "IMU accelerometer measurement (specific force), body frame (imu_link), m/s²",
+    "latitude": "GPS measurement, WGS84 latitude, deg (NaN during a dropout)",
+    "longitude": "GPS measurement, WGS84 longitude, deg",
+    "gps_altitude": "GPS measurement, altitude AMSL, m",
+    "lidar_range": "LiDAR range measurement, m (NaN: no return)",
+    "AMSL": "barometric (ISA pressure) altitude, m",
+    "baro_pressure": "barometer static pressure measurement, Pa",
+    "gt_linear_acc_x": "ground-truth specific force at the centre of mass, body frame, m/s²",
+    "imu_stamp": "time of the IMU sample this row holds, s", "gps_stamp": "time of the GPS sample this row holds, s",
+    "baro_stamp": "time of the barometer sample this row holds, s",
+    "lidar_stamp": "time of the LiDAR sample this row holds, s",
 }
 
 

@@ -8,6 +8,7 @@ inside jit and vmap.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -69,3 +70,43 @@ def inside(hf: Heightfield, x_m, y_m, margin_m=0.0):
     return (
         (x_m >= hf.x0_m + margin_m) & (x_m <= x1 - margin_m) & (y_m >= hf.y0_m + margin_m) & (y_m <= y1 - margin_m)
     )
+
+
+def ray_cast(hf: Heightfield, origin_m, direction, t_min_m, t_max_m, n_steps: int = 128, n_refine: int = 24):
+    """Distance along a ray to its first intersection with the bilinear terrain surface.
+
+    The ray is marched at ``n_steps`` even samples over [t_min_m, t_max_m] to find the first
+    sample below the surface, then the crossing is refined by bisection (``n_refine`` halvings:
+    float32-exact for any range this is used for). MJX's own ray has no heightfield case, hence
+    this. Returns (t_m, hit): t_m is NaN where the ray finds no terrain inside the grid within
+    the limits (open sky, or leaving the mapped region). For one ray; vmap for many.
+    """
+    origin_m = jnp.asarray(origin_m, jnp.float32)
+    direction = jnp.asarray(direction, jnp.float32)
+
+    def below(t):
+        p = origin_m + t * direction
+        return p[2] - height_at(hf, p[0], p[1])
+
+    ts = jnp.linspace(t_min_m, t_max_m, n_steps)
+    gaps = jax.vmap(below)(ts)
+    under = gaps <= 0.0
+    k = jnp.argmax(under)  # first sample at or below the surface
+    any_hit = jnp.any(under)
+    lo = jnp.where(k > 0, ts[jnp.maximum(k - 1, 0)], t_min_m)
+    hi = ts[k]
+    starts_below = under[0]
+
+    def bisect(_, lh):
+        lo, hi = lh
+        mid = 0.5 * (lo + hi)
+        b = below(mid) <= 0.0
+        return jnp.where(b, lo, mid), jnp.where(b, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, n_refine, bisect, (lo, hi))
+    # Linear interpolation of the gap between the bracketing points for the last fraction.
+    glo, ghi = below(lo), below(hi)
+    t = jnp.where(ghi != glo, lo + (hi - lo) * glo / (glo - ghi), hi)
+    p = origin_m + t * direction
+    ok = any_hit & ~starts_below & inside(hf, p[0], p[1])
+    return jnp.where(ok, t, jnp.nan), ok

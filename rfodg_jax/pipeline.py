@@ -27,6 +27,8 @@ from rfodg_jax import manifest as mf
 from rfodg_jax import default_region, placement, quadrotor, rollout, terrain
 from rfodg_jax.errors import ConfigError, OutputError
 from rfodg_jax.overview import draw_overview
+from rfodg_jax.sensors import suite
+from rfodg_jax.sensors.camera import frame_rows, image_names
 from rfodg_jax.trajectories import KIND_NAMES, position
 from rfodg_jax.writer import BatchSpool, sha256_of, write_json_atomic, write_shard
 
@@ -40,9 +42,16 @@ _SPOOL = {
     "qw": np.float32, "qx": np.float32, "qy": np.float32, "qz": np.float32,
     "gt_angular_vel_x": np.float32, "gt_angular_vel_y": np.float32, "gt_angular_vel_z": np.float32,
     "terrain_elevation": np.float32, "crashed": np.bool_,
-    "ref_x": np.float32, "ref_y": np.float32, "ref_z": np.float32,  # internal: tracking error
+    "gt_linear_acc_x": np.float32, "gt_linear_acc_y": np.float32, "gt_linear_acc_z": np.float32,
+    "linear_acc_x": np.float32, "linear_acc_y": np.float32, "linear_acc_z": np.float32,
+    "angular_vel_x": np.float32, "angular_vel_y": np.float32, "angular_vel_z": np.float32,
+    "gps_altitude": np.float32, "baro_pressure": np.float32, "AMSL": np.float32, "lidar_range": np.float32,
+    # internal: become other columns on the host
+    "ref_x": np.float32, "ref_y": np.float32, "ref_z": np.float32,  # tracking error
+    "gps_x": np.float32, "gps_y": np.float32,  # → latitude, longitude (float64, pyproj)
+    "imu_k": np.int32, "gps_k": np.int32, "baro_k": np.int32, "lidar_k": np.int32,  # → *_stamp
 }
-_INTERNAL = {"ref_x", "ref_y", "ref_z"}
+_INTERNAL = {"ref_x", "ref_y", "ref_z", "gps_x", "gps_y", "imu_k", "gps_k", "baro_k", "lidar_k"}
 
 
 def rows_to_columns(rows: dict) -> dict:
@@ -52,12 +61,18 @@ def rows_to_columns(rows: dict) -> dict:
                        ("rpy_rad", ("orientation_x", "orientation_y", "orientation_z")),
                        ("quat_wxyz", ("qw", "qx", "qy", "qz")),
                        ("omega_radps", ("gt_angular_vel_x", "gt_angular_vel_y", "gt_angular_vel_z")),
-                       ("ref_pos_m", ("ref_x", "ref_y", "ref_z"))]:
+                       ("ref_pos_m", ("ref_x", "ref_y", "ref_z")),
+                       ("gt_specific_force_mps2", ("gt_linear_acc_x", "gt_linear_acc_y", "gt_linear_acc_z")),
+                       ("imu_meas", ("linear_acc_x", "linear_acc_y", "linear_acc_z",
+                                     "angular_vel_x", "angular_vel_y", "angular_vel_z")),
+                       ("gps_meas", ("gps_x", "gps_y", "gps_altitude")),
+                       ("baro_meas", ("baro_pressure", "AMSL")),
+                       ("lidar_meas", ("lidar_range",))]:
         arr = np.asarray(rows[key])
         for j, n in enumerate(names):
             out[n] = arr[..., j]
-    out["terrain_elevation"] = np.asarray(rows["terrain_m"])
-    out["crashed"] = np.asarray(rows["crashed"])
+    for n in ("terrain_m", "crashed", "imu_k", "gps_k", "baro_k", "lidar_k"):
+        out[{"terrain_m": "terrain_elevation"}.get(n, n)] = np.asarray(rows[n])
     return out
 
 
@@ -84,6 +99,7 @@ class Settings:
     overwrite: bool
     progress: bool
     compression: str
+    sensors: suite.SuiteConfig
 
     @property
     def substeps(self) -> int:
@@ -138,6 +154,7 @@ class Settings:
             touch_tolerance_m=float(ph.touch_tolerance_m), batch_size=bs, chunk_rows=chunk_rows,
             flights_per_shard=fps, out_dir=Path(str(out.dir)).expanduser().resolve(), overwrite=bool(out.overwrite),
             progress=bool(out.get("progress", True)), compression=str(out.compression),
+            sensors=suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate),
         )
 
 
@@ -258,6 +275,7 @@ def generate(cfg: DictConfig) -> Path:
     tmp_root = out / f".tmp-{os.getpid()}"
 
     region_files = terrain.write_region(region, out / "region")
+    sensors_manifest, tf = s.sensors.manifest(s.row_rate_hz)
     manifest = {
         "format_version": mf.FORMAT_VERSION, "complete": False, "fingerprint": fp, "engine": mf.engine_info(),
         "config": cfg_dict, "seed": s.seed,
@@ -279,7 +297,7 @@ def generate(cfg: DictConfig) -> Path:
             "vehicle": dataclasses.asdict(s.vehicle), "controller": dataclasses.asdict(s.controller),
         },
         "rows": {"rate_hz": s.row_rate_hz, "sorted_by": ["flight_id", "timestamp"]},
-        "sensors": {}, "tf": [],
+        "sensors": sensors_manifest, "tf": tf,
         "flights": [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))],
         "shards": [],
     }
@@ -313,15 +331,16 @@ def generate(cfg: DictConfig) -> Path:
                 continue
             sl = np.r_[b0:b1, np.full(B - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
             batch_trajs = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs)
+            batch_keys = placement.flight_keys(s.seed, ids[sl])
             T = int(n_rows[b0:b1].max())
             spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
             try:
-                states = rollout.init_flights(model, cp, batch_trajs)
+                states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys)
                 for r0 in range(0, T, s.chunk_rows):
                     states, rows = rollout.simulate_chunk(
                         model, hf, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
-                        terrain_contact=s.terrain_contact, collision_radius_m=vp.collision_radius_m,
-                        touch_tolerance_m=s.touch_tolerance_m)
+                        terrain_contact=s.terrain_contact, sensors_cfg=s.sensors,
+                        collision_radius_m=vp.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
                     n_valid = min(s.chunk_rows, T - r0)
                     spool.put(r0, rows_to_columns(rows), n_valid)
                     bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
@@ -365,7 +384,10 @@ def _restore_flight_results(manifest, done, names, b0, b1):
 
 def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, flight_recs, crash_t):
     parts = {k: [] for k in _SPOOL if k not in _INTERNAL}
-    extra = {"timestamp": [], "flight_id": []}
+    extra = {"timestamp": [], "flight_id": [], "imu_stamp": [], "gps_stamp": [], "baro_stamp": [], "lidar_stamp": [],
+             "gps_x": [], "gps_y": []}
+    names_col = []
+    clocks = dict(zip(suite.NAMES, s.sensors.clocks))
     results = []
     for j, i in enumerate(range(i0, i1)):
         n = int(n_rows[j])
@@ -373,6 +395,15 @@ def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, fli
             parts[k].append(spool.flight(k, i, n))
         extra["timestamp"].append(np.arange(n, dtype=np.float64) / s.row_rate_hz)
         extra["flight_id"].append(np.full(n, ids[j], np.int64))
+        for sensor in suite.NAMES:  # stamps exactly on each sensor's own grid, float64
+            k = spool.flight(f"{sensor}_k", i, n).astype(np.float64)
+            extra[f"{sensor}_stamp"].append(np.where(k >= 0, k / clocks[sensor].rate_hz, np.nan))
+        extra["gps_x"].append(spool.flight("gps_x", i, n))
+        extra["gps_y"].append(spool.flight("gps_y", i, n))
+        frames = np.full(n, None, object)
+        rows_with_frames = frame_rows(s.sensors.camera, n)
+        frames[rows_with_frames] = image_names(int(ids[j]), rows_with_frames // s.sensors.camera.every_n_rows)
+        names_col.append(frames)
         crashed = spool.flight("crashed", i, n)
         ok = ~crashed
         err = np.sqrt(sum((spool.flight(a, i, n) - spool.flight(r, i, n)) ** 2
@@ -392,6 +423,11 @@ def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, fli
     lon, lat = region.frame.to_wgs84(columns["tx"], columns["ty"])
     columns["gt_latitude"], columns["gt_longitude"] = lat, lon
     columns["gt_amsl"] = columns["tz"]
+    gx, gy = columns.pop("gps_x"), columns.pop("gps_y")
+    ok = np.isfinite(gx) & np.isfinite(gy)
+    glon, glat = region.frame.to_wgs84(np.where(ok, gx, 0.0), np.where(ok, gy, 0.0))
+    columns["longitude"], columns["latitude"] = np.where(ok, glon, np.nan), np.where(ok, glat, np.nan)
+    columns["image_name"] = np.concatenate(names_col)
     rec = write_shard(out / name, columns, {"seed": s.seed, "flight_ids": [int(x) for x in ids]}, s.compression)
     return {"path": name, "rows": rec["rows"], "sha256": rec["sha256"], "seed": s.seed,
             "flight_ids": [int(x) for x in ids], "flight_results": results}

@@ -150,6 +150,11 @@ def flight_key(seed, flight_id):
     return jax.random.fold_in(jax.random.PRNGKey(seed), flight_id)
 
 
+def flight_keys(seed: int, flight_ids) -> jnp.ndarray:
+    """(n, 2) PRNG keys of the flights, as :func:`flight_key`."""
+    return jax.vmap(lambda f: flight_key(seed, f))(jnp.asarray(np.asarray(flight_ids), jnp.uint32))
+
+
 @functools.lru_cache(maxsize=8)
 def _placer(cfg: PlacementConfig):
     """The jitted batch placer for one config (compiled once per config and terrain shape)."""

@@ -22,6 +22,7 @@ from rfodg_jax._mjx import mjx
 from rfodg_jax.controller import ControllerParams, control, desired_attitude, feedforward_force, quat_to_rot, rot_to_quat
 from rfodg_jax.heightfield import Heightfield, height_at
 from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.sensors import suite
 from rfodg_jax.trajectories import reference
 
 
@@ -30,9 +31,10 @@ class FlightState:
     data: mjx.Data
     crashed: jnp.ndarray  # bool
     crash_time_s: jnp.ndarray  # float32, NaN until the first touch
+    sensors: suite.SuiteState
 
 
-def init_flight(model: mjx.Model, cp: ControllerParams, traj) -> FlightState:
+def init_flight(model: mjx.Model, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj, flight_key) -> FlightState:
     """A flight on its reference at t = 0: position, velocity, attitude and body rates of the
     reference, motors already at their feed-forward thrusts (no start-up transient)."""
     ref = reference(traj, jnp.float32(0.0))
@@ -43,7 +45,7 @@ def init_flight(model: mjx.Model, cp: ControllerParams, traj) -> FlightState:
     u0 = control(cp, ref, ref.p_m, rot_to_quat(Rd), ref.v_mps, Wd)
     act = u0[: model.na] if model.na else d.act
     d = d.replace(qpos=qpos, qvel=qvel, ctrl=u0, act=act)
-    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32))
+    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32), suite.init(sensors_cfg, flight_key))
 
 
 def euler_zyx(R):
@@ -54,9 +56,12 @@ def euler_zyx(R):
     return jnp.stack([roll, pitch, yaw])
 
 
-def flight_step(model, hf: Heightfield, cp: ControllerParams, traj, state: FlightState, step_index,
-                terrain_contact: bool, collision_radius_m, touch_tolerance_m) -> FlightState:
-    """Advance one flight by one physics step (from t = step_index · dt)."""
+def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj,
+                state: FlightState, step_index, terrain_contact: bool, collision_radius_m, touch_tolerance_m):
+    """Advance one flight by one physics step from t = step_index · dt.
+
+    Returns (state at t + dt, the row of quantities at t: truth at t and every sensor's latest
+    sample with a stamp ≤ t)."""
     dt = model.opt.timestep
     t = step_index.astype(jnp.float32) * dt
     d = state.data
@@ -64,24 +69,21 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, traj, state: Fligh
     u = control(cp, ref, d.qpos[0:3], d.qpos[3:7], d.qvel[0:3], d.qvel[3:6])
     u = jnp.where(state.crashed, 0.0, u)
     new = mjx.step(model, d.replace(ctrl=u))
+    qacc = new.qacc  # accelerations at t, from the forward dynamics the step integrated
     if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
         new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos),
                           qvel=jnp.where(state.crashed, 0.0, new.qvel))
+        qacc = jnp.where(state.crashed, 0.0, qacc)
     ground = height_at(hf, new.qpos[0], new.qpos[1])
     touch = new.qpos[2] - collision_radius_m <= ground + touch_tolerance_m
     newly = touch & ~state.crashed
     if not terrain_contact:
         new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
     crash_time = jnp.where(newly, t + dt, state.crash_time_s)
-    return FlightState(new, state.crashed | touch, crash_time)
+    sensors = suite.step(sensors_cfg, hf, state.sensors, step_index, d.qpos, d.qvel, new.qpos, new.qvel, qacc)
 
-
-def flight_row(hf: Heightfield, traj, state: FlightState, t_s) -> dict:
-    """The ground-truth quantities of one row (float32), keyed by name."""
-    d = state.data
     R = quat_to_rot(d.qpos[3:7])
-    ref = reference(traj, t_s)
-    return {
+    row = {
         "pos_m": d.qpos[0:3],
         "quat_wxyz": d.qpos[3:7],
         "vel_mps": d.qvel[0:3],  # free joint: linear velocity in the world frame
@@ -90,28 +92,28 @@ def flight_row(hf: Heightfield, traj, state: FlightState, t_s) -> dict:
         "terrain_m": height_at(hf, d.qpos[0], d.qpos[1]),
         "crashed": state.crashed,
         "ref_pos_m": ref.p_m,
+        **suite.row(sensors_cfg, sensors, d.qpos, d.qvel, qacc),
     }
+    return FlightState(new, state.crashed | touch, crash_time, sensors), row
 
 
-@functools.partial(jax.jit, static_argnames=("n_rows", "substeps", "terrain_contact"))
+@functools.partial(jax.jit, static_argnames=("n_rows", "substeps", "terrain_contact", "sensors_cfg"))
 def simulate_chunk(model, hf, cp, trajs, states, row0, *, n_rows: int, substeps: int, terrain_contact: bool,
-                   collision_radius_m, touch_tolerance_m):
+                   sensors_cfg: suite.SuiteConfig, collision_radius_m, touch_tolerance_m):
     """Simulate ``n_rows`` rows of a batch from row ``row0``.
 
     Returns (states, rows) with rows[name] shaped (n_rows, batch, ...)."""
-    dt = model.opt.timestep
-    step = functools.partial(flight_step, model, hf, cp, terrain_contact=terrain_contact,
+    step = functools.partial(flight_step, model, hf, cp, sensors_cfg, terrain_contact=terrain_contact,
                              collision_radius_m=collision_radius_m, touch_tolerance_m=touch_tolerance_m)
     vstep = jax.vmap(step, in_axes=(0, 0, None))
-    vrow = jax.vmap(flight_row, in_axes=(None, 0, 0, None))
 
     def one_row(states, r):
         k0 = r * substeps
-        rows = vrow(hf, trajs, states, k0.astype(jnp.float32) * dt)
-        states = jax.lax.fori_loop(0, substeps, lambda i, s: vstep(trajs, s, k0 + i), states)
+        states, rows = vstep(trajs, states, k0)  # the row's own step records the row
+        states = jax.lax.fori_loop(1, substeps, lambda i, s: vstep(trajs, s, k0 + i)[0], states)
         return states, rows
 
     return jax.lax.scan(one_row, states, row0 + jnp.arange(n_rows, dtype=jnp.int32))
 
 
-init_flights = jax.jit(jax.vmap(init_flight, in_axes=(None, None, 0)))
+init_flights = jax.jit(jax.vmap(init_flight, in_axes=(None, None, None, 0, 0)), static_argnums=(2,))

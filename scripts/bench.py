@@ -5,7 +5,8 @@
     python scripts/bench.py --batches 1024 16384 65536 --seconds 10 --json bench_results/h100.json
 
 Measures, on the default region, for each batch size:
-  * the physics rollout (MJX + controller + crash check), with terrain contact off (the default)
+  * the physics + sensors rollout (MJX, controller, crash check, IMU/GPS/baro/LiDAR models) with
+    terrain contact off (the default)
     and on: physics steps/s and rows/s, compile time apart, and the real-time factor
     (simulated flight-seconds per wall second, summed over flights);
   * optionally (--e2e) the whole job to disk: rows/s written and peak host memory.
@@ -27,7 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omegaconf import OmegaConf
+
 from rfodg_jax import controller, default_region, placement, quadrotor, rollout, terrain
+from rfodg_jax.sensors import suite
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 def device_name() -> str:
@@ -44,9 +50,10 @@ def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: fl
     trajs, _ = placement.place_flights(0, np.arange(batch), hf, placement.PlacementConfig())
     trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
     n_rows = int(round(chunk_s * 200))
-    kw = dict(n_rows=n_rows, substeps=1, terrain_contact=contact, collision_radius_m=vp.collision_radius_m,
-              touch_tolerance_m=0.0)
-    states = rollout.init_flights(model, cp, trajs)
+    sensors = suite.SuiteConfig.from_cfg(OmegaConf.load(CONF / "sensors" / "default.yaml"), 200.0, 200.0)
+    kw = dict(n_rows=n_rows, substeps=1, terrain_contact=contact, sensors_cfg=sensors,
+              collision_radius_m=vp.collision_radius_m, touch_tolerance_m=0.0)
+    states = rollout.init_flights(model, cp, sensors, trajs, placement.flight_keys(0, np.arange(batch)))
     t0 = time.perf_counter()
     states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(0), **kw)
     jax.block_until_ready(rows)

@@ -84,29 +84,49 @@ def sim(tmp_path_factory):
     geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m), float(hf.dy_m))
     mj, model = quadrotor.build_model(vp, geo, 0.005, False)
     cp = controller.make_params(vp, controller.ControllerConfig())
-    return {"region": region, "hf": hf, "vehicle": vp, "geo": geo, "mj": mj, "model": model, "cp": cp, "dem": dem}
+    return {"region": region, "hf": hf, "vehicle": vp, "geo": geo, "mj": mj, "model": model, "cp": cp, "dem": dem,
+            "sensors": sensor_suite()}
+
+
+def sensor_config(**overrides):
+    """The default sensor config (conf/sensors/default.yaml) with dotted-key overrides."""
+    from omegaconf import OmegaConf
+
+    c = OmegaConf.load(REPO / "conf" / "sensors" / "default.yaml")
+    for k, v in overrides.items():
+        OmegaConf.update(c, k, v, merge=False)
+    return c
+
+
+def sensor_suite(physics_rate_hz=200.0, row_rate_hz=200.0, **overrides):
+    from rfodg_jax.sensors.suite import SuiteConfig
+
+    return SuiteConfig.from_cfg(sensor_config(**overrides), physics_rate_hz, row_rate_hz)
 
 
 BATCH = 8
 CHUNK = 400
 
 
-def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None):
+def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None, sensors=None, seed=0):
     """Fly a batch of BATCH trajectories for ``seconds`` at 200 Hz; returns rows as NumPy (T, B, ...)."""
     import jax
     import jax.numpy as jnp
 
     from rfodg_jax import rollout
 
+    from rfodg_jax.placement import flight_keys
+
     model = sim["model"] if model is None else model
+    sensors = sim["sensors"] if sensors is None else sensors
     trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
-    states = rollout.init_flights(model, sim["cp"], trajs)
+    states = rollout.init_flights(model, sim["cp"], sensors, trajs, flight_keys(seed, np.arange(BATCH)))
     n = int(round(seconds * 200)) + 1
     out = []
     for r0 in range(0, n, CHUNK):
         states, rows = rollout.simulate_chunk(
             model, sim["hf"], sim["cp"], trajs, states, jnp.int32(r0), n_rows=CHUNK, substeps=1,
-            terrain_contact=terrain_contact, collision_radius_m=sim["vehicle"].collision_radius_m,
+            terrain_contact=terrain_contact, sensors_cfg=sensors, collision_radius_m=sim["vehicle"].collision_radius_m,
             touch_tolerance_m=0.05 if terrain_contact else 0.0)
         out.append(jax.tree_util.tree_map(np.asarray, rows))
     rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *out)

@@ -69,10 +69,12 @@ def test_shard_schema_order_and_sorting(dataset):
     names = t.schema.names
     paper_present = [c for c in PAPER_COLUMNS if c in names]
     assert names[: len(paper_present)] == paper_present  # the paper's columns first, in its order
-    assert paper_present == ["timestamp", "tx", "ty", "tz", "vel_x", "vel_y", "vel_z",
-                             "orientation_x", "orientation_y", "orientation_z"]
-    for c in ["flight_id", "qw", "qx", "qy", "qz", "gt_latitude", "gt_longitude", "gt_amsl", "terrain_elevation", "crashed"]:
+    assert paper_present == PAPER_COLUMNS  # all 21 of the paper's columns
+    for c in ["flight_id", "qw", "qx", "qy", "qz", "gt_latitude", "gt_longitude", "gt_amsl", "terrain_elevation", "crashed",
+              "gps_altitude", "baro_pressure", "gps_stamp", "baro_stamp", "lidar_stamp"]:
         assert c in names
+    for c in ["latitude", "longitude", "gps_stamp", "baro_stamp", "lidar_stamp", "imu_stamp"]:
+        assert str(t.schema.field(c).type) == "double"
     assert str(t.schema.field("timestamp").type) == "double"
     assert str(t.schema.field("gt_latitude").type) == "double" and str(t.schema.field("flight_id").type) == "int64"
     fid = t["flight_id"].to_numpy()

@@ -1,0 +1,97 @@
+"""IMU: accelerometer specific force and gyro rate, body frame, MEMS noise model.
+
+Per sample at rate r (dt = 1/r):
+    accel = Rₘᵀ f(t) + b_a + σ_a·n,    b_a ← b_a + σ_ba·√dt·n   (bias random walk)
+    gyro  = Rₘᵀ ω(t) + b_g + σ_g·n,    b_g ← b_g + σ_bg·√dt·n
+with f the true specific force at the mount (from the physics' acceleration, not finite
+differences) and b_a, b_g drawn at turn-on from N(0, σ_turn_on). σ_a, σ_g are per-sample standard
+deviations at the IMU rate (the Gazebo / OS-RFODG convention); the equivalent white-noise
+densities are σ/√r (recorded in the manifest). σ_ba, σ_bg are random-walk densities (per √s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from rfodg_jax.errors import ConfigError
+from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.sensors.dropout import DropoutConfig
+from rfodg_jax.sensors.mount import Mount
+from rfodg_jax.sensors.truth import Truth, specific_force_b
+
+
+@dataclasses.dataclass(frozen=True)
+class ImuConfig:
+    rate_hz: float
+    noise: bool
+    accel_noise_sigma_mps2: float
+    gyro_noise_sigma_radps: float
+    accel_bias_turn_on_sigma_mps2: float
+    gyro_bias_turn_on_sigma_radps: float
+    accel_bias_random_walk_mps2_per_sqrt_s: float
+    gyro_bias_random_walk_radps_per_sqrt_s: float
+    mount: Mount
+    dropout: DropoutConfig
+
+    @classmethod
+    def from_cfg(cls, c) -> "ImuConfig":
+        vals = {f: float(c[f]) for f in ("accel_noise_sigma_mps2", "gyro_noise_sigma_radps",
+                                         "accel_bias_turn_on_sigma_mps2", "gyro_bias_turn_on_sigma_radps",
+                                         "accel_bias_random_walk_mps2_per_sqrt_s",
+                                         "gyro_bias_random_walk_radps_per_sqrt_s")}
+        for k, v in vals.items():
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"sensors.imu.{k} must be ≥ 0, got {v}")
+        return cls(float(c.rate_hz), bool(c.noise), **vals, mount=Mount.from_cfg(c.mount, "imu_link", "sensors.imu"),
+                   dropout=DropoutConfig.from_cfg(c.get("dropout"), "sensors.imu"))
+
+    def manifest(self) -> dict:
+        return {
+            "rate_hz": self.rate_hz, "noise": self.noise, "frame": "imu_link (body FLU at the mount)",
+            "accel_noise_sigma_mps2": self.accel_noise_sigma_mps2, "gyro_noise_sigma_radps": self.gyro_noise_sigma_radps,
+            "noise_sigma_is": "per sample at rate_hz",
+            "accel_noise_density_mps2_per_sqrt_hz": self.accel_noise_sigma_mps2 / math.sqrt(self.rate_hz),
+            "gyro_noise_density_radps_per_sqrt_hz": self.gyro_noise_sigma_radps / math.sqrt(self.rate_hz),
+            "accel_bias_turn_on_sigma_mps2": self.accel_bias_turn_on_sigma_mps2,
+            "gyro_bias_turn_on_sigma_radps": self.gyro_bias_turn_on_sigma_radps,
+            "accel_bias_random_walk_mps2_per_sqrt_s": self.accel_bias_random_walk_mps2_per_sqrt_s,
+            "gyro_bias_random_walk_radps_per_sqrt_s": self.gyro_bias_random_walk_radps_per_sqrt_s,
+            "dropout": dataclasses.asdict(self.dropout),
+        }
+
+
+@pytree_dataclass
+class ImuState:
+    accel_bias_mps2: jnp.ndarray
+    gyro_bias_radps: jnp.ndarray
+
+
+def init(cfg: ImuConfig, key) -> ImuState:
+    k1, k2 = jax.random.split(key)
+    on = 1.0 if cfg.noise else 0.0
+    return ImuState(on * cfg.accel_bias_turn_on_sigma_mps2 * jax.random.normal(k1, (3,)),
+                    on * cfg.gyro_bias_turn_on_sigma_radps * jax.random.normal(k2, (3,)))
+
+
+def ideal(cfg: ImuConfig, truth: Truth):
+    """Noise-free (specific force, angular rate) in the IMU frame."""
+    Rm = jnp.asarray(cfg.mount.rotation, jnp.float32)
+    return Rm.T @ specific_force_b(truth, cfg.mount.translation_m), Rm.T @ truth.omega_b
+
+
+def sample(cfg: ImuConfig, st: ImuState, key, truth: Truth):
+    """(state', measurement (6,) = accel xyz, gyro xyz)."""
+    f, w = ideal(cfg, truth)
+    if not cfg.noise:
+        return st, jnp.concatenate([f, w])
+    z = jax.random.normal(key, (4, 3))  # one draw per sample: this runs at 200 Hz for every flight
+    sq = math.sqrt(1.0 / cfg.rate_hz)
+    ba = st.accel_bias_mps2 + cfg.accel_bias_random_walk_mps2_per_sqrt_s * sq * z[0]
+    bg = st.gyro_bias_radps + cfg.gyro_bias_random_walk_radps_per_sqrt_s * sq * z[1]
+    acc = f + ba + cfg.accel_noise_sigma_mps2 * z[2]
+    gyr = w + bg + cfg.gyro_noise_sigma_radps * z[3]
+    return ImuState(ba, bg), jnp.concatenate([acc, gyr])
