@@ -60,18 +60,22 @@ def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: fl
     compile_s = time.perf_counter() - t0
     n_chunks = max(1, int(round(seconds / chunk_s)))
     times = []
+    r0 = n_rows  # the clock runs on across repeats: the flights stay on their references
     for _ in range(repeats):
         t0 = time.perf_counter()
-        for k in range(n_chunks):
-            states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32((k + 1) * n_rows), **kw)
+        for _ in range(n_chunks):
+            states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(r0), **kw)
             host = jax.tree_util.tree_map(np.asarray, rows)  # include the device→host copy
+            r0 += n_rows
         times.append(time.perf_counter() - t0)
+    crashed = int(np.asarray(states.crashed).sum())
     wall = float(np.median(times))
     steps = batch * n_chunks * n_rows
     return {"bench": "rollout", "batch": batch, "terrain_contact": contact, "sim_seconds": n_chunks * chunk_s,
             "compile_s": round(compile_s, 2), "wall_s": round(wall, 3), "steps_per_s": steps / wall,
             "rows_per_s": steps / wall, "real_time_factor": batch * n_chunks * chunk_s / wall,
-            "row_bytes_to_host": int(sum(x.nbytes for x in jax.tree_util.tree_leaves(host)) / (batch * n_rows))}
+            "row_bytes_to_host": int(sum(x.nbytes for x in jax.tree_util.tree_leaves(host)) / (batch * n_rows)),
+            "crashed": crashed}
 
 
 def bench_e2e(flights: int, seconds: float) -> dict:

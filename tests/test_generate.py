@@ -240,3 +240,30 @@ def test_cli_bad_input_exits_2_with_message(tmp_path):
     assert "DEM file not found: /no/such/dem.tif" in r.stderr
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_sensor_columns_are_consistent_with_truth(dataset):
+    """The written measurements sit where the truth says, within their noise, on their grids."""
+    from rfodg_jax.geo import WorldFrame
+
+    m = json.loads((dataset / "manifest.json").read_text())
+    t = pq.read_table(dataset / "shards" / "part-00000.parquet")
+    d = {n: t[n].to_numpy(zero_copy_only=False) for n in t.schema.names}
+    frame = WorldFrame(m["world_frame"]["origin_lat"], m["world_frame"]["origin_lon"])
+    gx, gy = frame.from_wgs84(d["longitude"], d["latitude"])
+    err_h = np.hypot(gx - d["tx"], gy - d["ty"])
+    assert np.percentile(err_h, 50) < 6.0 and err_h.max() < 25.0  # σ 2 m per axis
+    assert np.abs(d["AMSL"] - d["gt_amsl"]).max() < 1.0  # σ 0.1 m plus a slow drift
+    agl = d["tz"] - d["terrain_elevation"]
+    ok = np.isfinite(d["lidar_range"])
+    assert ok.mean() > 0.9 and np.median(np.abs(d["lidar_range"][ok] - agl[ok])) < 2.0
+    assert np.abs(np.median(d["linear_acc_z"]) - 9.81) < 0.5  # near-level flight: ≈ g on body z
+    for name, rate in (("gps", 5.0), ("baro", 50.0), ("lidar", 10.0), ("imu", 200.0)):
+        stamp = d[f"{name}_stamp"]
+        np.testing.assert_allclose(stamp * rate, np.round(stamp * rate), atol=1e-9)  # on its own grid
+        assert np.all(stamp <= d["timestamp"] + 1e-12) and np.all(d["timestamp"] - stamp < 1 / rate)
+    names = d["image_name"]
+    with_frame = np.flatnonzero([n is not None for n in names])
+    np.testing.assert_allclose(d["timestamp"][with_frame] % 1.0, 0.0)  # 1 Hz trigger on the row grid
+    assert len(set(names[with_frame])) == len(with_frame)  # unique
+    assert m["sensors"]["camera"]["frames_rendered"] is False
