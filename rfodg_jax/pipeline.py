@@ -274,7 +274,7 @@ def generate(cfg: DictConfig) -> Path:
     out = s.out_dir
     tmp_root = out / f".tmp-{os.getpid()}"
 
-    region_files = terrain.write_region(region, out / "region")
+    region_files = terrain.REGION_FILES
     sensors_manifest, tf = s.sensors.manifest(s.row_rate_hz)
     manifest = {
         "format_version": mf.FORMAT_VERSION, "complete": False, "fingerprint": fp, "engine": mf.engine_info(),
@@ -301,6 +301,9 @@ def generate(cfg: DictConfig) -> Path:
         "flights": [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))],
         "shards": [],
     }
+    # The journal first: a run killed from here on leaves a folder that a rerun can take up.
+    write_json_atomic(out / "manifest.json", manifest)
+    terrain.write_region(region, out / "region")
 
     vp = s.vehicle
     geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m),

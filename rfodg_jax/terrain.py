@@ -317,6 +317,9 @@ def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None):
             tmp.unlink()
 
 
+REGION_FILES = {"dem": "region/dem.tif", "ortho": "region/ortho.tif"}  # relative to the dataset
+
+
 def write_region(region: Region, region_dir) -> dict:
     """Write region/dem.tif and region/ortho.tif; returns their paths relative to the dataset."""
     region_dir = Path(region_dir)
@@ -328,7 +331,7 @@ def write_region(region: Region, region_dir) -> dict:
         os.replace(tmp, region_dir / "ortho.tif")
     else:
         write_geotiff(region_dir / "ortho.tif", region.ortho_rgb, region.ortho_grid)
-    return {"dem": "region/dem.tif", "ortho": "region/ortho.tif"}
+    return dict(REGION_FILES)
 
 
 def crs_of(path) -> CRS:

@@ -267,3 +267,29 @@ def test_sensor_columns_are_consistent_with_truth(dataset):
     np.testing.assert_allclose(d["timestamp"][with_frame] % 1.0, 0.0)  # 1 Hz trigger on the row grid
     assert len(set(names[with_frame])) == len(with_frame)  # unique
     assert m["sensors"]["camera"]["frames_rendered"] is False
+
+
+def test_interrupted_run_looks_incomplete_and_resumes(dataset, tmp_path, monkeypatch):
+    import rfodg_jax.pipeline as pl
+
+    out = tmp_path / "killed"
+    real = pl._write_shard
+    calls = []
+
+    def dies_on_second(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as if the user pressed Ctrl-C while the second batch was written
+        return real(*a, **k)
+
+    monkeypatch.setattr(pl, "_write_shard", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        generate(cfg(*TINY, f"output.dir={out}"))
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["complete"] is False and [s["path"] for s in m["shards"]] == ["shards/part-00000.parquet"]
+    assert sorted(p.name for p in (out / "shards").iterdir()) == ["part-00000.parquet"]  # no half-written shard
+    assert not list(out.glob(".tmp-*")) and not list(out.rglob("*.tmp"))
+    monkeypatch.setattr(pl, "_write_shard", real)
+    generate(cfg(*TINY, f"output.dir={out}"))
+    assert json.loads((out / "manifest.json").read_text())["complete"] is True
+    assert shard_hashes(out) == shard_hashes(dataset)
