@@ -29,7 +29,7 @@ from rfodg_jax.errors import ConfigError, OutputError
 from rfodg_jax.overview import draw_overview
 from rfodg_jax.sensors import suite
 from rfodg_jax.sensors.camera import frame_rows, image_names
-from rfodg_jax.trajectories import KIND_NAMES, position
+from rfodg_jax.trajectories import position
 from rfodg_jax.writer import BatchSpool, sha256_of, write_json_atomic, write_shard
 
 log = logging.getLogger("rfodg_jax")

@@ -1,6 +1,5 @@
 """Sensor models: statistical and physical checks against the configured values, not snapshots."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
