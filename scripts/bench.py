@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -84,11 +84,14 @@ def bench_e2e(flights: int, seconds: float) -> dict:
         cmd = [sys.executable, str(Path(__file__).with_name("generate.py")), f"trajectory.num_flights={flights}",
                f"trajectory.duration_s={seconds}", f"output.dir={out}", "output.progress=false"]
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak memory, not every child's
         wall = time.perf_counter() - t0
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise RuntimeError(f"generate.py failed: {proc.stderr.read().decode()[-2000:]}")
         m = json.loads((out / "manifest.json").read_text())
         size = sum(p.stat().st_size for p in (out / "shards").glob("*.parquet"))
-    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    peak_kb = usage.ru_maxrss
     rows = m["summary"]["rows"]
     return {"bench": "e2e", "batch": flights, "sim_seconds": seconds, "wall_s": round(wall, 2),
             "job_s": m["summary"]["wall_time_s"], "rows_per_s": rows / wall, "rows": rows,
@@ -126,7 +129,7 @@ def main():
         print(f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s wall {r['wall_s']} s", flush=True)
 
     dev = device_name()
-    print(f"\ndevice: {dev}   jax {jax.__version__}   host cores: {len(__import__('os').sched_getaffinity(0))}")
+    print(f"\ndevice: {dev}   jax {jax.__version__}   host cores: {len(os.sched_getaffinity(0))}")
     print(f"{'bench':8} {'batch':>7} {'contact':>7} {'steps/s':>10} {'rows/s':>10} {'RTF':>9} {'compile s':>9} {'wall s':>7}")
     for r in results:
         print(f"{r['bench']:8} {r['batch']:>7} {str(r.get('terrain_contact', '-')):>7} {r.get('steps_per_s', float('nan')):>10.3g} "
