@@ -141,6 +141,14 @@ class Settings:
         first = t.get("first_flight_id", 0)
         if not isinstance(first, int) or first < 0:
             raise ConfigError(f"trajectory.first_flight_id must be an integer ≥ 0, got {first!r}")
+        touch_tol = ph.get("touch_tolerance_m")
+        if touch_tol is None:
+            # With MJX contact the sphere rests on MuJoCo's triangulated surface, which can sit a few
+            # cm off the bilinear h(x, y) inside a cell; the height query needs that much slack.
+            touch_tol = 0.05 if bool(ph.terrain_contact) else 0.0
+        touch_tol = float(touch_tol)
+        if not (math.isfinite(touch_tol) and touch_tol >= 0):
+            raise ConfigError(f"physics.touch_tolerance_m must be ≥ 0, got {touch_tol}")
         seed = cfg.seed
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise ConfigError(f"seed must be an integer, got {seed!r}")
@@ -151,7 +159,7 @@ class Settings:
             duration_s=duration, loops=loops, placement=placement.PlacementConfig.from_cfg(t),
             vehicle=quadrotor.QuadrotorParams.from_cfg(cfg.vehicle), controller=ctl.ControllerConfig.from_cfg(cfg.controller),
             physics_rate_hz=rate, row_rate_hz=row_rate, terrain_contact=bool(ph.terrain_contact),
-            touch_tolerance_m=float(ph.touch_tolerance_m), batch_size=bs, chunk_rows=chunk_rows,
+            touch_tolerance_m=touch_tol, batch_size=bs, chunk_rows=chunk_rows,
             flights_per_shard=fps, out_dir=Path(str(out.dir)).expanduser().resolve(), overwrite=bool(out.overwrite),
             progress=bool(out.get("progress", True)), compression=str(out.compression),
             sensors=suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate),

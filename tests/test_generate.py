@@ -293,3 +293,13 @@ def test_interrupted_run_looks_incomplete_and_resumes(dataset, tmp_path, monkeyp
     generate(cfg(*TINY, f"output.dir={out}"))
     assert json.loads((out / "manifest.json").read_text())["complete"] is True
     assert shard_hashes(out) == shard_hashes(dataset)
+
+
+@pytest.mark.slow
+def test_terrain_contact_mode_through_the_job(tmp_path, default_region):
+    out = tmp_path / "contact"
+    generate(cfg(*TINY, "trajectory.num_flights=2", "physics.terrain_contact=true", f"output.dir={out}"))
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["physics"]["terrain_contact"] is True and "contact" in m["physics"]["crash_check"]
+    assert m["summary"]["crashed_flights"] == 0 and m["summary"]["rows"] == 2 * 601
+    assert max(f["tracking_rms_m"] for f in m["flights"]) < 0.5
