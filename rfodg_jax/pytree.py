@@ -16,13 +16,3 @@ def pytree_dataclass(cls):
     data = [f.name for f in fields if not f.metadata.get("static", False)]
     meta = [f.name for f in fields if f.metadata.get("static", False)]
     return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
-
-
-def static_field(**kwargs):
-    """A dataclass field that is static for JAX (shape-like configuration, not an array)."""
-    return dataclasses.field(metadata={"static": True}, **kwargs)
-
-
-def replace(obj, **changes):
-    """``dataclasses.replace`` re-exported for pytree dataclasses."""
-    return dataclasses.replace(obj, **changes)

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
-from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from rasterio.fill import fillnodata
 from rasterio.transform import Affine
@@ -332,8 +331,3 @@ def write_region(region: Region, region_dir) -> dict:
     else:
         write_geotiff(region_dir / "ortho.tif", region.ortho_rgb, region.ortho_grid)
     return dict(REGION_FILES)
-
-
-def crs_of(path) -> CRS:
-    with rasterio.open(path) as ds:
-        return ds.crs

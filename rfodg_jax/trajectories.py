@@ -89,8 +89,3 @@ def reference(traj: Parametric, t_s) -> Reference:
     yaw = jnp.arctan2(v[1], v[0])
     yaw_rate = jnp.where(vh2 > 1e-6, (v[0] * a[1] - v[1] * a[0]) / jnp.maximum(vh2, 1e-6), 0.0)
     return Reference(p, v, a, j, yaw, yaw_rate)
-
-
-def period_s(traj: Parametric):
-    """Time of one full loop (2π/ω): both curves repeat with it."""
-    return 2.0 * jnp.pi / traj.omega_radps
