@@ -34,45 +34,41 @@ from rfodg_jax.writer import BatchSpool, sha256_of, write_json_atomic, write_sha
 
 log = logging.getLogger("rfodg_jax")
 
-# Spool columns: rows of the rollout → dataset columns (float32 unless said).
-_SPOOL = {
-    "tx": np.float32, "ty": np.float32, "tz": np.float32,
-    "vel_x": np.float32, "vel_y": np.float32, "vel_z": np.float32,
-    "orientation_x": np.float32, "orientation_y": np.float32, "orientation_z": np.float32,
-    "qw": np.float32, "qx": np.float32, "qy": np.float32, "qz": np.float32,
-    "gt_angular_vel_x": np.float32, "gt_angular_vel_y": np.float32, "gt_angular_vel_z": np.float32,
-    "terrain_elevation": np.float32, "crashed": np.bool_,
-    "gt_linear_acc_x": np.float32, "gt_linear_acc_y": np.float32, "gt_linear_acc_z": np.float32,
-    "linear_acc_x": np.float32, "linear_acc_y": np.float32, "linear_acc_z": np.float32,
-    "angular_vel_x": np.float32, "angular_vel_y": np.float32, "angular_vel_z": np.float32,
-    "gps_altitude": np.float32, "baro_pressure": np.float32, "AMSL": np.float32, "lidar_range": np.float32,
+# How the rollout's row fields (T, B[, k]) become spool columns (T, B): one table, so a column is
+# added in one place. A vector field lists one column per component; all are float32 unless said.
+_ROW_FIELDS = [
+    ("pos_m", ("tx", "ty", "tz"), np.float32),
+    ("vel_mps", ("vel_x", "vel_y", "vel_z"), np.float32),
+    ("rpy_rad", ("orientation_x", "orientation_y", "orientation_z"), np.float32),
+    ("quat_wxyz", ("qw", "qx", "qy", "qz"), np.float32),
+    ("omega_radps", ("gt_angular_vel_x", "gt_angular_vel_y", "gt_angular_vel_z"), np.float32),
+    ("terrain_m", ("terrain_elevation",), np.float32),
+    ("crashed", ("crashed",), np.bool_),
+    ("gt_specific_force_mps2", ("gt_linear_acc_x", "gt_linear_acc_y", "gt_linear_acc_z"), np.float32),
+    ("imu_meas", ("linear_acc_x", "linear_acc_y", "linear_acc_z", "angular_vel_x", "angular_vel_y", "angular_vel_z"),
+     np.float32),
+    ("baro_meas", ("baro_pressure", "AMSL"), np.float32),
+    ("lidar_meas", ("lidar_range",), np.float32),
+    ("gps_meas", ("gps_x", "gps_y", "gps_altitude"), np.float32),
     # internal: become other columns on the host
-    "ref_x": np.float32, "ref_y": np.float32, "ref_z": np.float32,  # tracking error
-    "gps_x": np.float32, "gps_y": np.float32,  # → latitude, longitude (float64, pyproj)
-    "imu_k": np.int32, "gps_k": np.int32, "baro_k": np.int32, "lidar_k": np.int32,  # → *_stamp
-}
+    ("ref_pos_m", ("ref_x", "ref_y", "ref_z"), np.float32),  # → tracking error in the manifest
+    *((f"{n}_k", (f"{n}_k",), np.int32) for n in ("imu", "gps", "baro", "lidar")),  # → *_stamp
+]
+_SPOOL = {name: dt for _, names, dt in _ROW_FIELDS for name in names}
+# gps_x / gps_y → latitude / longitude (float64, pyproj)
 _INTERNAL = {"ref_x", "ref_y", "ref_z", "gps_x", "gps_y", "imu_k", "gps_k", "baro_k", "lidar_k"}
 
 
 def rows_to_columns(rows: dict) -> dict:
-    """Rollout rows {name: (T, B, k)} → spool columns {name: (T, B)}."""
+    """Rollout rows {name: (T, B[, k])} → spool columns {name: (T, B)}."""
     out = {}
-    for key, names in [("pos_m", ("tx", "ty", "tz")), ("vel_mps", ("vel_x", "vel_y", "vel_z")),
-                       ("rpy_rad", ("orientation_x", "orientation_y", "orientation_z")),
-                       ("quat_wxyz", ("qw", "qx", "qy", "qz")),
-                       ("omega_radps", ("gt_angular_vel_x", "gt_angular_vel_y", "gt_angular_vel_z")),
-                       ("ref_pos_m", ("ref_x", "ref_y", "ref_z")),
-                       ("gt_specific_force_mps2", ("gt_linear_acc_x", "gt_linear_acc_y", "gt_linear_acc_z")),
-                       ("imu_meas", ("linear_acc_x", "linear_acc_y", "linear_acc_z",
-                                     "angular_vel_x", "angular_vel_y", "angular_vel_z")),
-                       ("gps_meas", ("gps_x", "gps_y", "gps_altitude")),
-                       ("baro_meas", ("baro_pressure", "AMSL")),
-                       ("lidar_meas", ("lidar_range",))]:
+    for key, names, _ in _ROW_FIELDS:
         arr = np.asarray(rows[key])
-        for j, n in enumerate(names):
-            out[n] = arr[..., j]
-    for n in ("terrain_m", "crashed", "imu_k", "gps_k", "baro_k", "lidar_k"):
-        out[{"terrain_m": "terrain_elevation"}.get(n, n)] = np.asarray(rows[n])
+        if len(names) == 1 and arr.ndim == 2:
+            out[names[0]] = arr
+        else:
+            for j, n in enumerate(names):
+                out[n] = arr[..., j]
     return out
 
 
@@ -415,15 +411,14 @@ def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, fli
         rows_with_frames = frame_rows(s.sensors.camera, n)
         frames[rows_with_frames] = image_names(int(ids[j]), rows_with_frames // s.sensors.camera.every_n_rows)
         names_col.append(frames)
-        crashed = spool.flight("crashed", i, n)
+        crashed = parts["crashed"][-1]
         ok = ~crashed
-        err = np.sqrt(sum((spool.flight(a, i, n) - spool.flight(r, i, n)) ** 2
-                          for a, r in [("tx", "ref_x"), ("ty", "ref_y"), ("tz", "ref_z")]))
+        pos = [parts[a][-1] for a in ("tx", "ty", "tz")]
+        err = np.sqrt(sum((p - spool.flight(r, i, n)) ** 2 for p, r in zip(pos, ("ref_x", "ref_y", "ref_z"))))
         res = {
             "flight_id": int(ids[j]), "rows": n, "crashed": bool(crashed.any()),
             "crash_time_s": float(crash_t[j]) if crashed.any() and np.isfinite(crash_t[j]) else None,
-            "crash_position": ([float(spool.flight(a, i, n)[np.argmax(crashed)]) for a in ("tx", "ty", "tz")]
-                               if crashed.any() else None),
+            "crash_position": [float(p[np.argmax(crashed)]) for p in pos] if crashed.any() else None,
             "tracking_rms_m": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
             "tracking_max_m": float(err[ok].max()) if ok.any() else None,
             "shard": name,

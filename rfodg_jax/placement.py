@@ -141,8 +141,7 @@ def _place_one(key, hf, cfg):
     ok = jnp.all(jnp.stack(list(checks.values())), axis=0)
     best = jnp.argmax(ok)  # first valid candidate
     pick = lambda x: x[best]  # noqa: E731
-    return (jax.tree_util.tree_map(pick, trajs), jnp.any(ok), {k: v for k, v in checks.items()},
-            jax.tree_util.tree_map(pick, info))
+    return jax.tree_util.tree_map(pick, trajs), jnp.any(ok), checks, jax.tree_util.tree_map(pick, info)
 
 
 def flight_key(seed, flight_id):

@@ -22,7 +22,7 @@ from rfodg_jax.pytree import pytree_dataclass
 from rfodg_jax.sensors import barometer, dropout, gps, imu, lidar
 from rfodg_jax.sensors.camera import CameraConfig
 from rfodg_jax.sensors.schedule import Clock
-from rfodg_jax.sensors.truth import Truth, interpolate, specific_force_b
+from rfodg_jax.sensors.truth import Truth, at_state, interpolate, specific_force_b
 
 SENSOR_DOMAIN = 0x5E75  # separates sensor keys from the placement's use of the flight key
 NAMES = ("imu", "gps", "baro", "lidar")
@@ -159,6 +159,5 @@ def row(cfg: SuiteConfig, st: SuiteState, qpos, qvel, qacc) -> dict:
         ch = st.channels[n]
         out[f"{n}_meas"] = ch.held
         out[f"{n}_k"] = ch.held_k
-    truth = interpolate(qpos, qvel, qpos, qvel, qacc, jnp.float32(0.0))
-    out["gt_specific_force_mps2"] = specific_force_b(truth)
+    out["gt_specific_force_mps2"] = specific_force_b(at_state(qpos, qvel, qacc))
     return out

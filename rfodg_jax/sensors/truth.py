@@ -34,6 +34,11 @@ def interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha) -> Truth:
                  lerp(qvel0[3:6], qvel1[3:6]), qacc[0:3], qacc[3:6])
 
 
+def at_state(qpos, qvel, qacc) -> Truth:
+    """The true state at a physics state itself (no interpolation)."""
+    return Truth(qpos[0:3], quat_to_rot(qpos[3:7]), qvel[0:3], qvel[3:6], qacc[0:3], qacc[3:6])
+
+
 def specific_force_b(t: Truth, r_b=(0.0, 0.0, 0.0)):
     """What an ideal accelerometer at body point r_b reads, body frame: Rᵀ(a − g) plus the
     lever-arm terms α × r + ω × (ω × r). Hovering: (0, 0, +9.81)."""
