@@ -7,6 +7,7 @@ defaults:
   - controller: se3
   - physics: default
   - sensors: default
+  - render: default
   - output: default
   - override hydra/job_logging: stdout
   - _self_

@@ -72,41 +72,68 @@ def inside(hf: Heightfield, x_m, y_m, margin_m=0.0):
     )
 
 
-def ray_cast(hf: Heightfield, origin_m, direction, t_min_m, t_max_m, n_steps: int = 128, n_refine: int = 24):
-    """Distance along a ray to its first intersection with the bilinear terrain surface.
+def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 128, n_refine: int = 24):
+    """Ray parameter t of the first intersection of origin_m + t·direction with the bilinear
+    terrain surface, for t in [t_min, t_max] (t is in units of |direction|: metres for a unit
+    direction, z-depth for a camera ray whose optical-z component is 1).
 
-    The ray is marched at ``n_steps`` even samples over [t_min_m, t_max_m] to find the first
-    sample below the surface, then the crossing is refined by bisection (``n_refine`` halvings:
-    float32-exact for any range this is used for). MJX's own ray has no heightfield case, hence
-    this. Returns (t_m, hit): t_m is NaN where the ray finds no terrain inside the grid within
-    the limits (open sky, or leaving the mapped region). For one ray; vmap for many.
+    The ray is sampled at ``n_steps`` even steps over [t_min, t_max] until a sample lies at or below
+    the surface (a while loop, so a batch stops as soon as all its rays have hit), then the crossing
+    in that step is refined by bisection (``n_refine`` halvings) and a last linear interpolation of
+    the gap. A ray can miss only a feature thinner than one step along it. MJX's own ray has no
+    heightfield case, hence this. Returns (t, hit): t is NaN where the ray finds no terrain inside
+    the grid within the limits (open sky, leaving the mapped region, or starting under the surface).
+    For one ray; vmap for many.
     """
     origin_m = jnp.asarray(origin_m, jnp.float32)
     direction = jnp.asarray(direction, jnp.float32)
+    t_min = jnp.asarray(t_min, jnp.float32)
+    t_max = jnp.asarray(t_max, jnp.float32)
+    step = (t_max - t_min) / (n_steps - 1)
 
-    def below(t):
+    def gap(t):
         p = origin_m + t * direction
         return p[2] - height_at(hf, p[0], p[1])
 
-    ts = jnp.linspace(t_min_m, t_max_m, n_steps)
-    gaps = jax.vmap(below)(ts)
-    under = gaps <= 0.0
-    k = jnp.argmax(under)  # first sample at or below the surface
-    any_hit = jnp.any(under)
-    lo = jnp.where(k > 0, ts[jnp.maximum(k - 1, 0)], t_min_m)
-    hi = ts[k]
-    starts_below = under[0]
+    starts_below = gap(t_min) <= 0.0
+
+    def more(c):
+        i, found = c
+        return (i < n_steps) & ~found
+
+    def march(c):
+        i, _ = c
+        return i + 1, gap(t_min + i.astype(jnp.float32) * step) <= 0.0
+
+    i, found = jax.lax.while_loop(more, march, (jnp.int32(1), starts_below))
+    hi = t_min + (i - 1).astype(jnp.float32) * step  # first sample at or below the surface
+    lo = jnp.maximum(hi - step, t_min)
 
     def bisect(_, lh):
         lo, hi = lh
         mid = 0.5 * (lo + hi)
-        b = below(mid) <= 0.0
+        b = gap(mid) <= 0.0
         return jnp.where(b, lo, mid), jnp.where(b, mid, hi)
 
     lo, hi = jax.lax.fori_loop(0, n_refine, bisect, (lo, hi))
-    # Linear interpolation of the gap between the bracketing points for the last fraction.
-    glo, ghi = below(lo), below(hi)
+    glo, ghi = gap(lo), gap(hi)
     t = jnp.where(ghi != glo, lo + (hi - lo) * glo / (glo - ghi), hi)
     p = origin_m + t * direction
-    ok = any_hit & ~starts_below & inside(hf, p[0], p[1])
+    ok = found & ~starts_below & (t_max > t_min) & inside(hf, p[0], p[1])
     return jnp.where(ok, t, jnp.nan), ok
+
+
+def slab_limits(z_lo_m, z_hi_m, bounds_m, origin_m, direction, t_max):
+    """[t_lo, t_hi] of the part of a ray that can meet terrain lying between heights z_lo_m and
+    z_hi_m inside the box bounds_m = (xmin, ymin, xmax, ymax), cut to [0, t_max]. Marching only
+    this stretch spends the samples where a hit is possible (t_lo ≥ t_hi: the ray cannot hit).
+    """
+    inf = jnp.float32(jnp.inf)
+    lo_b = jnp.stack([bounds_m[0], bounds_m[1], z_lo_m])
+    hi_b = jnp.stack([bounds_m[2], bounds_m[3], z_hi_m])
+    safe = jnp.where(direction == 0.0, 1.0, direction)
+    ta, tb = (lo_b - origin_m) / safe, (hi_b - origin_m) / safe
+    inside_axis = (origin_m >= lo_b) & (origin_m <= hi_b)
+    near = jnp.where(direction == 0.0, jnp.where(inside_axis, -inf, inf), jnp.minimum(ta, tb))
+    far = jnp.where(direction == 0.0, jnp.where(inside_axis, inf, -inf), jnp.maximum(ta, tb))
+    return jnp.maximum(jnp.max(near), 0.0), jnp.minimum(jnp.min(far), t_max)

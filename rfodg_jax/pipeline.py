@@ -29,6 +29,8 @@ from rfodg_jax.errors import ConfigError, OutputError
 from rfodg_jax.overview import draw_overview
 from rfodg_jax.sensors import suite
 from rfodg_jax.sensors.camera import frame_rows, image_names
+from rfodg_jax.render import frames as frames_io
+from rfodg_jax.render import raymarch, stage, texture
 from rfodg_jax.trajectories import position
 from rfodg_jax.writer import BatchSpool, sha256_of, write_json_atomic, write_shard
 
@@ -96,6 +98,12 @@ class Settings:
     progress: bool
     compression: str
     sensors: suite.SuiteConfig
+    render: raymarch.RenderConfig
+    vmap_frames: int | None
+
+    @property
+    def rendering(self) -> bool:
+        return self.render.enabled and self.sensors.camera.enabled
 
     @property
     def substeps(self) -> int:
@@ -150,6 +158,10 @@ class Settings:
             raise ConfigError(f"seed must be an integer, got {seed!r}")
         if out.dir is None or str(out.dir).strip() == "":
             raise ConfigError("output.dir must name a folder")
+        rc = cfg.get("render")
+        vmap_frames = rc.get("vmap_frames") if rc is not None else None
+        if vmap_frames is not None:
+            vmap_frames = pos_int(vmap_frames, "render.vmap_frames")
         return cls(
             seed=seed, num_flights=pos_int(t.num_flights, "trajectory.num_flights"), first_flight_id=first,
             duration_s=duration, loops=loops, placement=placement.PlacementConfig.from_cfg(t),
@@ -159,6 +171,7 @@ class Settings:
             flights_per_shard=fps, out_dir=Path(str(out.dir)).expanduser().resolve(), overwrite=bool(out.overwrite),
             progress=bool(out.get("progress", True)), compression=str(out.compression),
             sensors=suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate),
+            render=raymarch.RenderConfig.from_cfg(rc), vmap_frames=vmap_frames,
         )
 
 
@@ -199,12 +212,21 @@ def inspect_output(out: Path, fp: str, overwrite: bool) -> tuple[dict, bool]:
     done = {}
     for rec in old.get("shards", []):
         q = out / rec["path"]
-        if q.exists() and sha256_of(q) == rec["sha256"]:
+        if q.exists() and sha256_of(q) == rec["sha256"] and _frames_present(out, q):
             done[rec["path"]] = rec
     if old.get("complete") and len(done) == len(old.get("shards", [])) and all(
             (out / old["region"][k]).exists() for k in ("dem", "ortho", "overview")):
         raise _AlreadyComplete()
     return done, False
+
+
+def _frames_present(out: Path, shard: Path) -> bool:
+    """Every frame a shard names is on disk (a shard is written only after its frames are)."""
+    import pyarrow.parquet as pq
+
+    names = [n for n in pq.read_schema(shard).names if n in ("image_name", "depth_name")]
+    table = pq.read_table(shard, columns=names)
+    return all((out / f).exists() for n in names for f in table.column(n).drop_null().to_pylist())
 
 
 class _AlreadyComplete(Exception):
@@ -274,12 +296,21 @@ def generate(cfg: DictConfig) -> Path:
     log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
              s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
 
+    flight_keys = placement.flight_keys(s.seed, ids)
+    looks_rec, looks = stage.draw_appearances(s.render.appearance, flight_keys)
+
     claim_output(s.out_dir, replace)
     out = s.out_dir
     tmp_root = out / f".tmp-{os.getpid()}"
 
     region_files = terrain.REGION_FILES
     sensors_manifest, tf = s.sensors.manifest(s.row_rate_hz)
+    sensors_manifest["camera"]["frames_rendered"] = s.rendering
+    if s.rendering and s.render.depth and float(np.max(info["mean_agl_m"])) > 0.8 * s.render.depth_limit_m:
+        log.warning("depth PNGs hold at most %.3f m at render.depth_scale_m=%g; flights here are up to %.0f m above "
+                    "the terrain, so deeper pixels are written as 0 (no measurement); raise render.depth_scale_m "
+                    "(e.g. 0.002 for 131 m) to keep them", s.render.depth_limit_m, s.render.depth_scale_m,
+                    float(np.max(info["mean_agl_m"])))
     manifest = {
         "format_version": mf.FORMAT_VERSION, "complete": False, "fingerprint": fp, "engine": mf.engine_info(),
         "config": cfg_dict, "seed": s.seed,
@@ -302,6 +333,7 @@ def generate(cfg: DictConfig) -> Path:
         },
         "rows": {"rate_hz": s.row_rate_hz, "sorted_by": ["flight_id", "timestamp"]},
         "sensors": sensors_manifest, "tf": tf,
+        "render": {**s.render.manifest(), "enabled": s.rendering},
         "flights": [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))],
         "shards": [],
     }
@@ -314,6 +346,20 @@ def generate(cfg: DictConfig) -> Path:
                                              float(hf.dx_m), float(hf.dy_m))
     _, model = quadrotor.build_model(vp, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
     cp = ctl.make_params(vp, s.controller)
+    if s.render.appearance.any:
+        for f, rec in zip(manifest["flights"], looks_rec):
+            f["appearance"] = rec
+    render_stage = writer = None
+    if s.rendering:
+        planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in n_rows))
+        chunk = max(1, min(s.render.batch_frames, 1 << max(planned - 1, 0).bit_length()))  # few compiled shapes
+        vmap_frames = s.vmap_frames or (1 if jax.default_backend() == "cpu" else chunk)
+        fbar = tqdm(total=planned, unit="frame", desc="frames", disable=not s.progress, dynamic_ncols=True, position=1)
+        writer = frames_io.FrameWriter(out, s.render.png_workers, s.render.png_compression, max_pending=4 * chunk,
+                                       on_done=fbar.update)
+        scene = raymarch.make_scene(hf, texture.texture_of(region))
+        render_stage = stage.RenderStage(s.render, s.sensors.camera, scene, raymarch.camera_for(s.sensors.camera),
+                                         writer, chunk, vmap_frames)
 
     B = min(s.batch_size, s.num_flights)  # batch_size is whole shards, so batches never split a shard
     batches = [(b0, min(b0 + B, s.num_flights)) for b0 in range(0, s.num_flights, B)]
@@ -352,9 +398,18 @@ def generate(cfg: DictConfig) -> Path:
                     spool.put(r0, rows_to_columns(rows), n_valid)
                     bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
                 crash_t = np.asarray(states.crash_time_s)
+                plan = {}
+                if render_stage is not None:  # frames first: a shard is written only once its frames are
+                    plan = render_stage.plan(spool, b1 - b0, n_rows[b0:b1])
+                    render_stage.render_batch(spool, ids[b0:b1], plan, flight_keys[b0:b1],
+                                              jax.tree_util.tree_map(lambda v: v[b0:b1], looks))
+                    writer.drain()
+                    for j, r in plan.items():
+                        manifest["flights"][b0 + j]["frames"] = len(r)
                 for (f0, f1), name in zip(shard_ranges, names):
                     rec = _write_shard(out, name, spool, f0 - b0, f1 - b0, ids[f0:f1], n_rows[f0:f1], s, region,
-                                       manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0])
+                                       manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
+                                       {j - (f0 - b0): plan[j] for j in range(f0 - b0, f1 - b0) if j in plan})
                     shard_recs[name] = rec
             finally:
                 spool.close()
@@ -364,12 +419,16 @@ def generate(cfg: DictConfig) -> Path:
             write_json_atomic(out / "manifest.json", manifest)  # journal: a rerun resumes from here
     finally:
         bar.close()
+        if writer is not None:
+            writer.close()
+            fbar.close()
         shutil.rmtree(tmp_root, ignore_errors=True)
 
     _overview(out, region, trajs, manifest["flights"])
     crashed = sum(f["crashed"] for f in manifest["flights"])
     manifest["summary"] = {
         "flights": s.num_flights, "rows": total_rows, "crashed_flights": crashed,
+        "frames": int(sum(f.get("frames", 0) for f in manifest["flights"])),
         "tracking_rms_m_median": float(np.median([f["tracking_rms_m"] for f in manifest["flights"]])),
         "wall_time_s": round(time.time() - t_start, 2), "jax_backend": jax.default_backend(),
     }
@@ -389,11 +448,12 @@ def _restore_flight_results(manifest, done, names, b0, b1):
         f.update({k: v for k, v in by_id[f["flight_id"]].items() if k != "flight_id"})
 
 
-def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, flight_recs, crash_t):
+def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, flight_recs, crash_t, frames: dict):
+    """Write one shard; ``frames`` maps a flight's index in the shard to its rows with a written frame."""
     parts = {k: [] for k in _SPOOL if k not in _INTERNAL}
     extra = {"timestamp": [], "flight_id": [], "imu_stamp": [], "gps_stamp": [], "baro_stamp": [], "lidar_stamp": [],
              "gps_x": [], "gps_y": []}
-    names_col = []
+    names_col, depth_col = [], []
     clocks = dict(zip(suite.NAMES, s.sensors.clocks))
     results = []
     for j, i in enumerate(range(i0, i1)):
@@ -407,10 +467,14 @@ def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, fli
             extra[f"{sensor}_stamp"].append(np.where(k >= 0, k / clocks[sensor].rate_hz, np.nan))
         extra["gps_x"].append(spool.flight("gps_x", i, n))
         extra["gps_y"].append(spool.flight("gps_y", i, n))
-        frames = np.full(n, None, object)
-        rows_with_frames = frame_rows(s.sensors.camera, n)
-        frames[rows_with_frames] = image_names(int(ids[j]), rows_with_frames // s.sensors.camera.every_n_rows)
-        names_col.append(frames)
+        names = np.full(n, None, object)
+        rows_with_frames = frames.get(j, np.zeros(0, np.int64))
+        names[rows_with_frames] = image_names(int(ids[j]), rows_with_frames // s.sensors.camera.every_n_rows)
+        names_col.append(names)
+        if s.rendering and s.render.depth:
+            depth = np.full(n, None, object)
+            depth[rows_with_frames] = stage.depth_names(list(names[rows_with_frames]))
+            depth_col.append(depth)
         crashed = parts["crashed"][-1]
         ok = ~crashed
         pos = [parts[a][-1] for a in ("tx", "ty", "tz")]
@@ -434,6 +498,8 @@ def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, fli
     glon, glat = region.frame.to_wgs84(np.where(ok, gx, 0.0), np.where(ok, gy, 0.0))
     columns["longitude"], columns["latitude"] = np.where(ok, glon, np.nan), np.where(ok, glat, np.nan)
     columns["image_name"] = np.concatenate(names_col)
+    if depth_col:
+        columns["depth_name"] = np.concatenate(depth_col)
     rec = write_shard(out / name, columns, {"seed": s.seed, "flight_ids": [int(x) for x in ids]}, s.compression)
     return {"path": name, "rows": rec["rows"], "sha256": rec["sha256"], "seed": s.seed,
             "flight_ids": [int(x) for x in ids], "flight_results": results}

@@ -2,7 +2,7 @@
 
 Frames are taken on the row grid (every ``every_n_rows`` rows, or at ``rate_hz``, which must divide
 the row rate), so each frame's row holds the exact pose it was taken from; the rendering stage
-draws the frames of those rows. ``image_name`` is a relative path unique in the dataset.
+(:mod:`rfodg_jax.render`) draws the frames of those rows. ``image_name`` is a relative path unique in the dataset.
 The optical frame is the ROS one (x right, y down, z forward), reached from camera_link by
 rpy (−π/2, 0, −π/2).
 """
@@ -76,9 +76,7 @@ class CameraConfig:
     def manifest(self, row_rate_hz: float) -> dict:
         return {"enabled": self.enabled, "rate_hz": row_rate_hz / self.every_n_rows, "every_n_rows": self.every_n_rows,
                 "frame": "camera_optical_frame (x right, y down, z forward)", "camera_info": self.camera_info(),
-                # The trigger names the frames; this engine version has no renderer yet, so the
-                # PNGs under data_recordings/ are not written. Readers must not expect them.
-                "frames_rendered": False}
+                "image_name": "data_recordings/flight_NNNNNN/frame_NNNNNN.png (frame number = row // every_n_rows)"}
 
 
 def frame_rows(cfg: CameraConfig, n_rows: int) -> np.ndarray:

@@ -1,0 +1,269 @@
+"""The camera renderer: one ray per pixel through the heightfield, coloured from the orthophoto.
+
+For one frame (vmap for many): each pixel's ray leaves the optical centre along its direction in
+the optical frame (x right, y down, z forward; the pixel's undistorted normalised coordinates with
+z = 1, so the ray parameter *is* the z-depth), is cut to the stretch that can meet terrain (between
+the DEM's lowest and highest points and inside the grid), marched and refined by
+:func:`rfodg_jax.heightfield.ray_cast`, and takes the bilinear orthophoto colour at its first hit,
+so nearer terrain hides farther terrain. Rays that hit nothing (sky, off the map) get the sky
+colour and depth 0, the "no measurement" value of ROS 16-bit depth images.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfodg_jax.controller import quat_to_rot
+from rfodg_jax.errors import ConfigError
+from rfodg_jax.heightfield import Heightfield, height_at, ray_cast, slab_limits
+from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.render import appearance as app
+from rfodg_jax.render.texture import Texture, sample_rgb
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Static renderer settings (each value compiles its own renderer)."""
+
+    enabled: bool = True
+    depth: bool = False
+    depth_scale_m: float = 0.001  # metres per count of the 16-bit depth PNG (0.001: millimetres)
+    march_steps: int = 48  # samples over the stretch of a ray that can meet terrain
+    refine_steps: int = 12  # bisections of the step that crosses the surface
+    max_depth_m: float = 5000.0  # rays longer than this (z-depth) see sky
+    sky_rgb: tuple = (0.80, 0.86, 0.93)
+    batch_frames: int = 64  # frames rendered at once: bounds device memory (≈ 3.5 MB per frame)
+    png_workers: int = 0  # PNG encoders; 0: one per CPU core
+    png_compression: int = 1  # cv2.IMWRITE_PNG_COMPRESSION 0–9 (lossless at every level)
+    appearance: app.AppearanceConfig = app.AppearanceConfig()
+
+    @classmethod
+    def from_cfg(cls, c) -> "RenderConfig":
+        if c is None:
+            return cls(enabled=False)
+
+        def num(name, lo, hi, kind=float):
+            v = c.get(name, getattr(cls, name))
+            try:
+                x = kind(v)
+            except (TypeError, ValueError):
+                raise ConfigError(f"render.{name} must be a number, got {v!r}") from None
+            if kind is int and x != v:
+                raise ConfigError(f"render.{name} must be an integer, got {v!r}")
+            if not (lo <= x <= hi):
+                raise ConfigError(f"render.{name} must be in [{lo}, {hi}], got {v!r}")
+            return x
+
+        sky = tuple(float(v) for v in c.get("sky_rgb", cls.sky_rgb))
+        if len(sky) != 3 or not all(0 <= v <= 1 for v in sky):
+            raise ConfigError("render.sky_rgb must be three values in [0, 1]")
+        return cls(
+            enabled=bool(c.get("enabled", True)), depth=bool(c.get("depth", False)),
+            depth_scale_m=num("depth_scale_m", 1e-6, 10.0), march_steps=num("march_steps", 8, 100000, int),
+            refine_steps=num("refine_steps", 0, 64, int), max_depth_m=num("max_depth_m", 1.0, 1e7),
+            sky_rgb=sky, batch_frames=num("batch_frames", 1, 1 << 20, int), png_workers=num("png_workers", 0, 1024, int),
+            png_compression=num("png_compression", 0, 9, int),
+            appearance=app.AppearanceConfig.from_cfg(c.get("appearance")))
+
+    @property
+    def depth_limit_m(self) -> float:
+        """Largest depth a 16-bit PNG holds at this scale."""
+        return 65535 * self.depth_scale_m
+
+    def manifest(self) -> dict:
+        return {
+            "enabled": self.enabled, "renderer": "JAX ray-march of the bilinear heightfield, bilinear orthophoto colour",
+            "march_steps": self.march_steps, "refine_steps": self.refine_steps, "max_depth_m": self.max_depth_m,
+            "sky_rgb": list(self.sky_rgb), "rgb": "8-bit sRGB PNG, 3 channels",
+            "depth": ({"enabled": True, "encoding": "16-bit single-channel PNG (16UC1)", "quantity": "z-depth in the optical frame",
+                       "scale_m": self.depth_scale_m, "unit": "mm" if self.depth_scale_m == 0.001 else f"{self.depth_scale_m} m",
+                       "invalid": 0, "invalid_means": f"no terrain within max_depth_m, or deeper than {self.depth_limit_m:.3f} m"}
+                      if self.depth else {"enabled": False}),
+            "appearance": self.appearance.manifest(),
+        }
+
+
+@pytree_dataclass
+class Camera:
+    """A camera for the renderer: per-pixel ray directions and the mount, as arrays."""
+
+    rays_opt: jnp.ndarray  # (H, W, 3) float32: undistorted normalised (x, y, 1) per pixel, optical frame
+    R_base_opt: jnp.ndarray  # (3, 3) optical frame axes in base_link
+    t_base_opt_m: jnp.ndarray  # (3,) optical centre in base_link, m
+
+
+def pixel_rays(width: int, height: int, K, D) -> np.ndarray:
+    """(H, W, 3) float64 ray directions (x, y, 1) in the optical frame for pixel centres at integer
+    (u, v), as OpenCV and ROS CameraInfo place them; plumb_bob distortion removed with OpenCV."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], -1)[:, None, :]
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    D = np.asarray(D, np.float64)
+    if np.any(D != 0):
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        xy = cv2.undistortPoints(pts, K, D, criteria=crit)[:, 0, :]
+    else:
+        xy = np.stack([(pts[:, 0, 0] - K[0, 2]) / K[0, 0], (pts[:, 0, 1] - K[1, 2]) / K[1, 1]], -1)
+    return np.concatenate([xy, np.ones((len(xy), 1))], -1).reshape(height, width, 3)
+
+
+def camera_for(cam_cfg) -> Camera:
+    """From a :class:`rfodg_jax.sensors.camera.CameraConfig`."""
+    K = np.array(cam_cfg.camera_info()["K"]).reshape(3, 3)
+    T = cam_cfg.T_base_optical()
+    return Camera(jnp.asarray(pixel_rays(cam_cfg.width, cam_cfg.height, K, cam_cfg.distortion), jnp.float32),
+                  jnp.asarray(T[:3, :3], jnp.float32), jnp.asarray(T[:3, 3], jnp.float32))
+
+
+@pytree_dataclass
+class Scene:
+    hf: Heightfield
+    tex: Texture
+    z_lo_pyr: jnp.ndarray  # (levels, ny, nx): lowest / highest node within 2^k cells (Chebyshev) of a node,
+    z_hi_pyr: jnp.ndarray  # south-up like hf.z_m; the last level holds the whole grid's range
+    bounds_m: jnp.ndarray  # (xmin, ymin, xmax, ymax) of the grid nodes
+
+
+def _dilate(z: np.ndarray, r: int, op) -> np.ndarray:
+    """op (np.minimum / np.maximum) over the (2r+1)² window around each node, edges clamped."""
+    out = z
+    for axis in (0, 1):
+        n = out.shape[axis]
+        pad = np.pad(out, [(r, r) if a == axis else (0, 0) for a in (0, 1)], mode="edge")
+        acc = out.copy()
+        for sh in range(0, 2 * r + 1, max(1, r)):  # r is a power of two: three shifts cover the window
+            acc = op(acc, np.take(pad, np.arange(sh, sh + n), axis=axis))
+        out = acc
+    return out
+
+
+def make_scene(hf: Heightfield, tex: Texture) -> Scene:
+    z = np.asarray(hf.z_m, np.float32)
+    lo, hi = [_dilate(z, 1, np.minimum)], [_dilate(z, 1, np.maximum)]
+    r = 1
+    while r < max(z.shape):  # level k has window radius 2^k: level k-1 dilated by its own radius
+        lo.append(_dilate(lo[-1], r, np.minimum))
+        hi.append(_dilate(hi[-1], r, np.maximum))
+        r *= 2
+    lo.append(np.full_like(z, z.min()))
+    hi.append(np.full_like(z, z.max()))
+    # A hair of slack so a ray grazing a highest node still starts above the surface.
+    return Scene(hf, tex, jnp.asarray(np.stack(lo) - 0.01), jnp.asarray(np.stack(hi) + 0.01),
+                 jnp.asarray(hf.bounds_m(), jnp.float32))
+
+
+def local_limits(cfg: "RenderConfig", scene: Scene, o, d):
+    """[t_lo, t_hi] of a ray: the stretch that can meet terrain, using the terrain's height range
+    within the ray's horizontal reach of the point under the camera (a min/max pyramid), so the
+    march samples a few metres of height instead of the whole region's relief."""
+    hf = scene.hf
+    n_lvl = scene.z_lo_pyr.shape[0]
+    ny, nx = hf.z_m.shape
+    i = jnp.clip(jnp.round((o[0] - hf.x0_m) / hf.dx_m).astype(jnp.int32), 0, nx - 1)
+    j = jnp.clip(jnp.round((o[1] - hf.y0_m) / hf.dy_m).astype(jnp.int32), 0, ny - 1)
+    z_lo, z_hi = scene.z_lo_pyr[-1, 0, 0], scene.z_hi_pyr[-1, 0, 0]
+    h_speed = jnp.linalg.norm(d[:2])
+    for _ in range(2):  # the reach from the current lowest bound; a tighter bound shortens it
+        t_bottom = jnp.where(d[2] < 0, (o[2] - z_lo) / jnp.maximum(-d[2], 1e-12), jnp.inf)
+        reach_cells = jnp.minimum(t_bottom, cfg.max_depth_m) * h_speed / jnp.minimum(hf.dx_m, hf.dy_m) + 1.5
+        k = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(reach_cells, 1.0))).astype(jnp.int32), 0, n_lvl - 1)
+        z_lo = jnp.maximum(z_lo, scene.z_lo_pyr[k, j, i])
+        z_hi = jnp.minimum(z_hi, scene.z_hi_pyr[k, j, i])
+    return slab_limits(z_lo, z_hi, scene.bounds_m, o, d, jnp.float32(cfg.max_depth_m))
+
+
+def terrain_normal_w(hf: Heightfield, x_m, y_m):
+    """Unit surface normal (world) from central differences over one grid cell."""
+    ex, ey = hf.dx_m, hf.dy_m
+    gx = (height_at(hf, x_m + ex, y_m) - height_at(hf, x_m - ex, y_m)) / (2 * ex)
+    gy = (height_at(hf, x_m, y_m + ey) - height_at(hf, x_m, y_m - ey)) / (2 * ey)
+    n = jnp.stack([-gx, -gy, jnp.ones_like(gx)], -1)
+    return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def camera_pose_w(cam: Camera, p_w_m, q_wxyz):
+    """(optical centre in the world, m; R_world_optical) of a vehicle pose (base_link in the world)."""
+    R_wb = quat_to_rot(q_wxyz / jnp.linalg.norm(q_wxyz))
+    return p_w_m + R_wb @ cam.t_base_opt_m, R_wb @ cam.R_base_opt
+
+
+def render_frame(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, look: app.Appearance, key):
+    """One frame from the vehicle pose (base_link position p_w_m, quaternion w x y z body→world).
+
+    Returns (rgb (H, W, 3) uint8, depth_m (H, W) float32, NaN where no hit)."""
+    o, R_wo = camera_pose_w(cam, jnp.asarray(p_w_m, jnp.float32), jnp.asarray(q_wxyz, jnp.float32))
+    H, W, _ = cam.rays_opt.shape
+    d = cam.rays_opt.reshape(-1, 3) @ R_wo.T
+
+    def one_ray(d):
+        t0, t1 = local_limits(cfg, scene, o, d)
+        return ray_cast(scene.hf, o, d, t0, t1, n_steps=cfg.march_steps, n_refine=cfg.refine_steps)
+
+    t, ok = jax.vmap(one_ray)(d)
+    p = o + jnp.where(ok, t, 0.0)[:, None] * d
+    a = cfg.appearance
+    rgb = jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
+    if a.season:
+        rgb = app.season_shift(look, rgb)
+    if a.sun:
+        rgb = rgb * app.sun_shade(a, look, terrain_normal_w(scene.hf, p[:, 0], p[:, 1]))[:, None]
+    if a.haze:
+        rgb = app.haze(a, look, rgb, jnp.where(ok, t, 0.0) * jnp.linalg.norm(d, axis=-1))
+    rgb = jnp.where(ok[:, None], rgb, jnp.asarray(cfg.sky_rgb, jnp.float32))
+    if a.exposure:
+        rgb = app.expose(look, rgb)
+    if a.noise:
+        rgb = app.sensor_noise(look, rgb, key)
+    rgb_u8 = jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8).reshape(H, W, 3)
+    return rgb_u8, jnp.where(ok, t, jnp.nan).reshape(H, W)
+
+
+def depth_counts(cfg: RenderConfig, depth_m):
+    """16-bit depth image: round(depth / scale), 0 where there is no hit or it would overflow."""
+    c = jnp.round(jnp.nan_to_num(depth_m, nan=0.0) / cfg.depth_scale_m)
+    return jnp.where((c >= 1) & (c <= 65535), c, 0).astype(jnp.uint16)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "vmap_frames"))
+def render_frames(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, looks: app.Appearance, keys,
+                  vmap_frames: int = 1):
+    """A batch of frames: p_w_m (F, 3), q_wxyz (F, 4), looks and keys batched over F.
+
+    ``vmap_frames`` frames are rendered side by side at a time (``lax.map`` over groups): a GPU wants
+    them all at once, a CPU one at a time, so that a frame's working arrays stay in cache (on a
+    2-core CPU one frame at a time is 4× faster than 64 at once).
+    Returns {"rgb": (F, H, W, 3) uint8[, "depth": (F, H, W) uint16 counts of depth_scale_m]}."""
+
+    def one(args):
+        rgb, depth = render_frame(cfg, scene, cam, *args)
+        out = {"rgb": rgb}
+        if cfg.depth:
+            out["depth"] = depth_counts(cfg, depth)
+        return out
+
+    return jax.lax.map(one, (p_w_m, q_wxyz, looks, keys), batch_size=min(vmap_frames, p_w_m.shape[0]))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def render_depth_m(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz):
+    """Metric z-depth (F, H, W) float32 (NaN: no hit) for a batch of poses, without colour."""
+    look = app.to_internal({})
+    key = jax.random.PRNGKey(0)
+    return jax.vmap(lambda p, q: render_frame(cfg, scene, cam, p, q, look, key)[1])(p_w_m, q_wxyz)
+
+
+def frame_key(flight_key, frame_index):
+    """PRNG key of one frame's sensor noise."""
+    return jax.random.fold_in(jax.random.fold_in(flight_key, 0x5E1F), frame_index)
+
+
+def appearance_key(flight_key):
+    return jax.random.fold_in(flight_key, 0xA99E)
+
+

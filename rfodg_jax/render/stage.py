@@ -1,0 +1,92 @@
+"""The rendering stage of the job: the frames of one simulated batch, from the spooled rows to PNGs.
+
+Which rows carry a frame comes from the camera trigger (:mod:`rfodg_jax.sensors.camera`); rows from
+the physics step a flight crashed on carry none (the camera lies on the ground). Frames are
+rendered in fixed-size chunks (one compiled shape), the next chunk dispatched to the device before
+the current one is copied back and handed to the PNG pool, so device and host work overlap.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfodg_jax.render import appearance as app
+from rfodg_jax.render.frames import FrameWriter
+from rfodg_jax.render.raymarch import (Camera, RenderConfig, Scene, appearance_key, frame_key, render_frames)
+from rfodg_jax.sensors.camera import CameraConfig, frame_rows, image_names
+
+
+
+@jax.jit
+def _frame_keys(flight_keys, k):
+    return jax.vmap(frame_key)(flight_keys, k)
+
+
+def draw_appearances(cfg: app.AppearanceConfig, flight_keys) -> tuple[list, app.Appearance]:
+    """Per-flight drawn values: ([{name: float}] for the manifest, batched internal Appearance)."""
+    keys = jax.vmap(appearance_key)(flight_keys)
+    values = jax.vmap(lambda k: app.draw(cfg, k))(keys)
+    internal = jax.vmap(app.to_internal, axis_size=len(flight_keys))(values)
+    host = {k: np.asarray(v, np.float64) for k, v in values.items()}
+    records = [{k: round(float(v[i]), 6) for k, v in host.items()} for i in range(len(flight_keys))]
+    return records, internal
+
+
+def depth_names(names: list) -> list:
+    return [n.replace("/frame_", "/depth_") for n in names]
+
+
+class RenderStage:
+    def __init__(self, rcfg: RenderConfig, cam_cfg: CameraConfig, scene: Scene, cam: Camera, writer: FrameWriter,
+                 chunk_frames: int, vmap_frames: int):
+        self.rcfg, self.cam_cfg, self.scene, self.cam, self.writer = rcfg, cam_cfg, scene, cam, writer
+        self.chunk, self.vmap = chunk_frames, vmap_frames
+
+    def plan(self, spool, n_local: int, n_rows) -> dict:
+        """{local flight index: row indices with a frame} for the batch's real flights."""
+        out = {}
+        for j in range(n_local):
+            n = int(n_rows[j])
+            rows = frame_rows(self.cam_cfg, n)
+            crashed = spool.flight("crashed", j, n)
+            out[j] = rows[~crashed[rows]]
+        return out
+
+    def render_batch(self, spool, ids, plan: dict, flight_keys, looks: app.Appearance) -> int:
+        """Render and write every planned frame of the batch; returns the number of frames."""
+        local = np.concatenate([np.full(len(r), j, np.int64) for j, r in plan.items()] or [np.zeros(0, np.int64)])
+        rows = np.concatenate([r for r in plan.values()] or [np.zeros(0, np.int64)])
+        if len(rows) == 0:
+            return 0
+        every = self.cam_cfg.every_n_rows
+        names = []
+        for j, r in plan.items():
+            names += image_names(int(ids[j]), r // every)
+        dnames = depth_names(names) if self.rcfg.depth else None
+        pos = np.stack([spool.arrays[c][local, rows] for c in ("tx", "ty", "tz")], -1).astype(np.float32)
+        quat = np.stack([spool.arrays[c][local, rows] for c in ("qw", "qx", "qy", "qz")], -1).astype(np.float32)
+        keys = _frame_keys(jnp.asarray(np.asarray(flight_keys)[local]), jnp.asarray(rows // every, jnp.int32))
+        looks_f = jax.tree_util.tree_map(lambda v: v[jnp.asarray(local)], looks)
+        n = len(rows)
+        C = self.chunk
+
+        def dispatch(c0):
+            sl = np.minimum(np.arange(c0, c0 + C), n - 1)  # pad the last chunk by repeating a frame
+            return render_frames(self.rcfg, self.scene, self.cam, jnp.asarray(pos[sl]), jnp.asarray(quat[sl]),
+                                 jax.tree_util.tree_map(lambda v: v[sl], looks_f), keys[sl], vmap_frames=self.vmap)
+
+        starts = list(range(0, n, C))
+        nxt = dispatch(starts[0])
+        for ci, c0 in enumerate(starts):
+            cur = nxt
+            if ci + 1 < len(starts):
+                nxt = dispatch(starts[ci + 1])  # the device renders on while this chunk is written
+            rgb = np.asarray(cur["rgb"])
+            depth = np.asarray(cur["depth"]) if self.rcfg.depth else None
+            for f in range(min(C, n - c0)):
+                self.writer.submit(names[c0 + f], rgb[f])
+                if depth is not None:
+                    self.writer.submit(dnames[c0 + f], depth[f])
+        return n

@@ -1,0 +1,354 @@
+"""The renderer: geometry against OpenCV's projection, depth, occlusion, SIFT registration to the
+orthophoto on the default region, appearance variation, and the frames a dataset writes."""
+
+import json
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from conftest import sensor_suite
+from test_generate import TINY, cfg
+
+from rfodg_jax import default_region, terrain
+from rfodg_jax.heightfield import height_at, make_heightfield
+from rfodg_jax.pipeline import generate
+from rfodg_jax.render import appearance as app
+from rfodg_jax.render import raymarch as rm
+from rfodg_jax.render.texture import make_texture
+
+CFG = rm.RenderConfig()
+
+
+def quat_rpy(roll, pitch, yaw):
+    """w x y z of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cr, sr, cp, sp, cy, sy = (np.cos(roll / 2), np.sin(roll / 2), np.cos(pitch / 2), np.sin(pitch / 2),
+                              np.cos(yaw / 2), np.sin(yaw / 2))
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy])
+
+
+def scene_of(z_south_up, dx, tex_rgb, tex_res, x0=-500.0, y0=-500.0):
+    """A scene on a grid whose node (0, 0) is at (x0, y0); the texture covers the same extent."""
+    ny, nx = z_south_up.shape
+    hf = make_heightfield(z_south_up, x0, y0, dx, dx)
+    y_top = y0 + (ny - 1) * dx
+    return rm.make_scene(hf, make_texture(tex_rgb, x0, y_top, tex_res))
+
+
+def neutral(n):
+    return jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n,)), app.to_internal({}))
+
+
+def render(cfg, scene, cam, p, q, looks=None, keys=None):
+    p, q = jnp.asarray(np.atleast_2d(p), jnp.float32), jnp.asarray(np.atleast_2d(q), jnp.float32)
+    n = p.shape[0]
+    looks = neutral(n) if looks is None else looks
+    keys = jax.random.split(jax.random.PRNGKey(0), n) if keys is None else keys
+    return rm.render_frames(cfg, scene, cam, p, q, looks, keys)
+
+
+def world_from_pose(p, q, cam_cfg):
+    """4×4 T_world_optical from the recorded pose and the manifest's T_base_sensor."""
+    from rfodg_jax.controller import quat_to_rot
+
+    T_wb = np.eye(4)
+    T_wb[:3, :3] = np.asarray(quat_to_rot(jnp.asarray(q, jnp.float32)), np.float64)
+    T_wb[:3, 3] = p
+    return T_wb @ np.asarray(cam_cfg.T_base_optical())
+
+
+def project(points_w, T_wo, cam_cfg):
+    """OpenCV projection of world points with the camera's K and D."""
+    T_ow = np.linalg.inv(T_wo)
+    rvec, _ = cv2.Rodrigues(T_ow[:3, :3])
+    K = np.array(cam_cfg.camera_info()["K"]).reshape(3, 3)
+    px, _ = cv2.projectPoints(np.asarray(points_w, np.float64), rvec, T_ow[:3, 3], K, np.asarray(cam_cfg.distortion))
+    return px[:, 0, :]
+
+
+def marker_texture(res, n_px, centres_px, size_px=5):
+    """Grey texture with red square markers centred on the given (col, row) pixel positions."""
+    rgb = np.full((n_px, n_px, 3), 128, np.uint8)
+    h = size_px // 2
+    for c, r in centres_px:
+        rgb[r - h:r + h + 1, c - h:c + h + 1] = (255, 0, 0)
+    return rgb
+
+
+def red_centroids(img, guesses, radius=12):
+    w = np.clip(img[..., 0].astype(float) - img[..., 1].astype(float), 0, None)
+    out = []
+    for u, v in guesses:
+        u0, v0 = int(round(u)), int(round(v))
+        sl = np.s_[max(v0 - radius, 0):v0 + radius + 1, max(u0 - radius, 0):u0 + radius + 1]
+        vv, uu = np.mgrid[sl]
+        ww = w[sl]
+        out.append((float((ww * uu).sum() / ww.sum()), float((ww * vv).sum() / ww.sum())))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("terrain_kind, distortion", [("flat", None), ("hills", None), ("hills", [-0.12, 0.03, 0.001, -0.002, 0.0])])
+def test_painted_points_appear_at_their_projected_pixels(terrain_kind, distortion):
+    """Markers painted into the orthophoto, projected by OpenCV with the pose and the camera model
+    the manifest records, sit where the renderer draws them (≤ 0.5 px)."""
+    dx, tex_res, n_tex = 10.0, 0.5, 2001  # 1 km square, texture at 0.5 m
+    yy, xx = np.mgrid[0:101, 0:101] * dx - 500.0
+    z = 800.0 + (0.0 if terrain_kind == "flat" else 1.0) * (25 * np.sin(xx / 90.0) * np.cos(yy / 70.0) + 0.02 * xx)
+    rng = np.random.default_rng(0)
+    overrides = {} if distortion is None else {"camera.distortion": distortion}
+    cam_cfg = sensor_suite(**overrides).camera
+    cam = rm.camera_for(cam_cfg)
+    p = np.array([12.0, -7.0, 0.0])
+    hf0 = make_heightfield(z.astype(np.float32), -500.0, -500.0, dx, dx)
+    p[2] = float(height_at(hf0, p[0], p[1])) + 70.0
+    q = quat_rpy(0.08, -0.06, 0.7)
+    T_wo = world_from_pose(p, q, cam_cfg)
+    # Marker ground points: where chosen pixels' rays meet the terrain (found independently by
+    # a fine march), snapped to texture pixel centres; their projection is the prediction.
+    targets = np.array([[40, 30], [280, 30], [40, 210], [280, 210], [160, 120], [100, 170]], float)
+    K = np.array(cam_cfg.camera_info()["K"]).reshape(3, 3)
+    norm = cv2.undistortPoints(targets[:, None, :], K, np.asarray(cam_cfg.distortion),
+                               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))[:, 0, :]
+    dirs = np.c_[norm, np.ones(len(norm))] @ T_wo[:3, :3].T
+    from rfodg_jax.heightfield import ray_cast
+
+    t, ok = jax.vmap(lambda d: ray_cast(hf0, T_wo[:3, 3], d, 0.0, 500.0, n_steps=4000, n_refine=30))(jnp.asarray(dirs, jnp.float32))
+    assert bool(np.all(ok))
+    ground = T_wo[:3, 3] + np.asarray(t)[:, None] * dirs
+    cols = np.round((ground[:, 0] + 500.0) / tex_res - 0.5).astype(int)
+    rows = np.round((500.0 - ground[:, 1]) / tex_res - 0.5).astype(int)
+    tex = marker_texture(tex_res, n_tex, zip(cols, rows))
+    centres = np.c_[-500.0 + (cols + 0.5) * tex_res, 500.0 - (rows + 0.5) * tex_res]
+    centres = np.c_[centres, np.asarray(height_at(hf0, jnp.asarray(centres[:, 0], jnp.float32), jnp.asarray(centres[:, 1], jnp.float32)))]
+    predicted = project(centres, T_wo, cam_cfg)
+    scene = scene_of(z.astype(np.float32), dx, tex, tex_res)
+    img = np.asarray(render(CFG, scene, cam, p, q)["rgb"][0])
+    found = red_centroids(img, predicted)
+    err = np.linalg.norm(found - predicted, axis=1)
+    assert err.max() <= 0.5, (err, found, predicted)
+
+
+def test_flat_ground_depth_and_footprint():
+    """Nadir camera over flat ground at h: depth = camera height − h at every pixel, and the
+    ground under the image corners is where the intrinsics put it."""
+    h, dx = 812.5, 20.0
+    z = np.full((51, 51), h, np.float32)
+    cam_cfg = sensor_suite().camera
+    cam = rm.camera_for(cam_cfg)
+    scene = scene_of(z, dx, np.full((1000, 1000, 3), 90, np.uint8), 1.0)
+    p, q = np.array([3.0, 4.0, h + 60.0]), np.array([1.0, 0, 0, 0])
+    cfg = rm.RenderConfig(depth=True)
+    depth = np.asarray(rm.render_depth_m(cfg, scene, cam, jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[0])
+    cam_z = p[2] - 0.05  # the mount is 5 cm below base_link
+    np.testing.assert_allclose(depth, cam_z - h, atol=2e-3)
+    counts = np.asarray(render(cfg, scene, cam, p, q)["depth"][0])
+    assert counts.dtype == np.uint16 and np.all(np.abs(counts.astype(float) - (cam_z - h) * 1000) <= 2)
+    # Footprint: the optical axis looks down, image x (right) is world −y, image y (down) is world −x.
+    T_wo = world_from_pose(p, q, cam_cfg)
+    o, R = T_wo[:3, 3], T_wo[:3, :3]
+    rays = np.asarray(cam.rays_opt)
+    for v, u in [(0, 0), (0, 319), (239, 0), (239, 319), (120, 160)]:
+        g = o + depth[v, u] * (R @ rays[v, u])
+        Z = cam_z - h
+        expect = np.array([o[0] - (v - cam_cfg.cy) / cam_cfg.fy * Z, o[1] - (u - cam_cfg.cx) / cam_cfg.fx * Z, h])
+        np.testing.assert_allclose(g, expect, atol=5e-3)
+    width_m = 320 / cam_cfg.fx * (cam_z - h)
+    g_left = o + depth[120, 0] * (R @ rays[120, 0])
+    g_right = o + depth[120, 319] * (R @ rays[120, 319])
+    assert abs(np.linalg.norm(g_left - g_right) - width_m * 319 / 320) < 0.01
+
+
+def test_a_ridge_hides_the_valley_behind_it():
+    dx = 5.0
+    yy, xx = np.mgrid[0:201, 0:201] * dx - 500.0
+    valley = np.full(xx.shape, 700.0)
+    ridge = valley + 90.0 * np.exp(-((xx - 100.0) ** 2) / (2 * 8.0 ** 2))
+    tex = np.zeros((1000, 1000, 3), np.uint8)
+    cols_x = -500.0 + (np.arange(1000) + 0.5)
+    tex[:, np.abs(cols_x - 100.0) < 25.0] = (255, 0, 0)  # the ridge is red
+    tex[:, cols_x > 140.0] = (0, 0, 255)  # the valley beyond it blue
+    # Oblique: pitch the camera 20° below the horizon, looking east (+x) from 60 m above the floor.
+    cam_cfg = sensor_suite(**{"camera.mount.rpy_rad": [0.0, float(np.deg2rad(20.0)), 0.0]}).camera
+    cam = rm.camera_for(cam_cfg)
+    p, q = np.array([0.0, 0.0, 760.0]), np.array([1.0, 0, 0, 0])
+    with_ridge = np.asarray(render(CFG, scene_of(ridge.astype(np.float32), dx, tex, 1.0), cam, p, q)["rgb"][0])
+    without = np.asarray(render(CFG, scene_of(valley.astype(np.float32), dx, tex, 1.0), cam, p, q)["rgb"][0])
+    centre = np.s_[110:130, 150:170]
+    assert np.all(without[centre][..., 2] > 200)  # the flat valley floor is seen along the axis
+    assert np.all(with_ridge[centre][..., 0] > 200) and np.all(with_ridge[centre][..., 2] < 50)  # the ridge blocks it
+    d_ridge = np.asarray(rm.render_depth_m(CFG, scene_of(ridge.astype(np.float32), dx, tex, 1.0), cam,
+                                           jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[0])
+    fine = rm.RenderConfig(march_steps=4000, refine_steps=30)
+    d_fine = np.asarray(rm.render_depth_m(fine, scene_of(ridge.astype(np.float32), dx, tex, 1.0), cam,
+                                          jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[0])
+    assert np.array_equal(np.isnan(d_ridge), np.isnan(d_fine))
+    # Level, the camera sees sky above the horizon: sky colour, depth NaN (0 in a depth PNG).
+    level = rm.camera_for(sensor_suite(**{"camera.mount.rpy_rad": [0.0, 0.0, 0.0]}).camera)
+    flat_scene = scene_of(valley.astype(np.float32), dx, tex, 1.0)
+    d_level = np.asarray(rm.render_depth_m(CFG, flat_scene, level, jnp.asarray(p[None], jnp.float32),
+                                           jnp.asarray(q[None], jnp.float32))[0])
+    assert np.isnan(d_level[:100]).all() and not np.isnan(d_level[200:]).any()
+    sky = np.asarray(render(CFG, flat_scene, level, p, q)["rgb"][0])[10, 10]
+    np.testing.assert_array_equal(sky, np.round(np.asarray(CFG.sky_rgb) * 255).astype(np.uint8))
+    np.testing.assert_allclose(d_ridge, d_fine, atol=0.05, equal_nan=True)  # the default march finds the first hit
+
+
+@pytest.fixture(scope="module")
+def default_scene(default_region):
+    region = terrain.load_region(*default_region)
+    from rfodg_jax.render.texture import texture_of
+
+    return region, rm.make_scene(region.heightfield(), texture_of(region))
+
+
+def test_frames_register_to_the_orthophoto_with_sift(default_scene):
+    """Frames at 100 m above the default region match the orthophoto crop under them (SIFT + RANSAC
+    homography): inlier ratio ≥ 0.9 and the frame centre geolocated within 1 m."""
+    region, scene = default_scene
+    hf, g = scene.hf, region.ortho_grid
+    cam = rm.camera_for(sensor_suite().camera)
+    rng = np.random.default_rng(11)
+    n = 6
+    x, y = rng.uniform(-2500, 2500, n), rng.uniform(-900, 900, n)
+    z = np.asarray(height_at(hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + 100.0
+    yaw = rng.uniform(0, 2 * np.pi, n)
+    p = np.c_[x, y, z]
+    q = np.stack([quat_rpy(0.03, -0.02, a) for a in yaw])
+    imgs = np.asarray(render(CFG, scene, cam, p, q)["rgb"])
+    depth = np.asarray(rm.render_depth_m(CFG, scene, cam, jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32)))
+    sift = cv2.SIFT_create()
+    for f in range(n):
+        o, R = (np.asarray(a, np.float64) for a in rm.camera_pose_w(cam, jnp.asarray(p[f], jnp.float32), jnp.asarray(q[f], jnp.float32)))
+        truth = o + depth[f, 120, 160] * (R @ np.asarray(cam.rays_opt[120, 160], np.float64))
+        half = 140.0
+        c0, r0 = int((truth[0] - half - g.x_left_m) / g.res_m), int((g.y_top_m - truth[1] - half) / g.res_m)
+        crop = np.ascontiguousarray(region.ortho_rgb[r0:r0 + int(2 * half / g.res_m), c0:c0 + int(2 * half / g.res_m)])
+        # Bring the map crop to the frame's nominal ground sampling (known from the altitude), as
+        # image-to-map registration does; SIFT then matches like with like.
+        s = g.res_m / (100.0 / 277.19)
+        crop = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        k1, d1 = sift.detectAndCompute(cv2.cvtColor(imgs[f], cv2.COLOR_RGB2GRAY), None)
+        k2, d2 = sift.detectAndCompute(cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY), None)
+        good = [a for a, b in cv2.BFMatcher().knnMatch(d1, d2, k=2) if a.distance < 0.75 * b.distance]
+        assert len(good) >= 15, f"frame {f}: only {len(good)} SIFT matches"
+        src = np.float32([k1[a.queryIdx].pt for a in good])
+        dst = (np.float32([k2[a.trainIdx].pt for a in good]) + 0.5) / s - 0.5  # crop pixels (cv2.resize centres)
+        H, mask = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
+        c = H @ np.array([160.0, 120.0, 1.0])
+        col, row = c[0] / c[2], c[1] / c[2]
+        est = np.array([g.x_left_m + (c0 + col + 0.5) * g.res_m, g.y_top_m - (r0 + row + 0.5) * g.res_m])
+        assert mask.mean() >= 0.9, f"frame {f}: inlier ratio {mask.mean():.2f}"
+        assert np.linalg.norm(est - truth[:2]) < 1.0, f"frame {f}: geolocation error {np.linalg.norm(est - truth[:2]):.2f} m"
+
+
+def test_appearance_variations_change_frames_reproducibly(default_scene):
+    region, scene = default_scene
+    cam = rm.camera_for(sensor_suite().camera)
+    hf = scene.hf
+    p = np.array([[300.0, 100.0, float(height_at(hf, 300.0, 100.0)) + 90.0]] * 2)
+    q = np.array([[1.0, 0, 0, 0]] * 2)
+    base = np.asarray(render(CFG, scene, cam, p, q)["rgb"])
+    on = {"sun": {"enabled": True, "azimuth_deg": [120, 120], "elevation_deg": [30, 30], "ambient": 0.35},
+          "season": {"enabled": True, "hue_shift_deg": [10, 10], "saturation": [0.7, 0.7]},
+          "haze": {"enabled": True, "visibility_km": [1.0, 1.0], "rgb": [0.78, 0.80, 0.84]},
+          "exposure": {"enabled": True, "ev": [0.3, 0.3], "gamma": [1.1, 1.1]},
+          "noise": {"enabled": True, "sigma": [0.02, 0.02]}}
+    from omegaconf import OmegaConf
+
+    for comp in on:
+        acfg = app.AppearanceConfig.from_cfg(OmegaConf.create({comp: on[comp]}))
+        vals = app.draw(acfg, jax.random.PRNGKey(3))
+        assert set(vals) == {n for n, _ in acfg.ranges}
+        look = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (2,)), app.to_internal(vals))
+        rc = rm.RenderConfig(appearance=acfg)
+        keys = jax.random.split(jax.random.PRNGKey(1), 2)
+        a = np.asarray(render(rc, scene, cam, p, q, look, keys)["rgb"])
+        b = np.asarray(render(rc, scene, cam, p, q, look, keys)["rgb"])
+        assert np.array_equal(a, b), comp  # reproducible from the keys
+        diff = np.abs(a.astype(int) - base.astype(int)).mean()
+        assert diff > 1.0, (comp, diff)  # and it really changes the frame
+        if comp == "noise":  # noise differs between frames of the same pose; nothing else does
+            assert not np.array_equal(a[0], a[1])
+        else:
+            assert np.array_equal(a[0], a[1])
+    # The sun over flat ground keeps its brightness (the shading is relative to level ground).
+    acfg = app.AppearanceConfig.from_cfg(OmegaConf.create({"sun": on["sun"]}))
+    look = app.to_internal(app.draw(acfg, jax.random.PRNGKey(0)))
+    assert abs(float(app.sun_shade(acfg, look, jnp.array([0.0, 0.0, 1.0]))) - 1.0) < 1e-6
+
+
+# ------------------------------------------------------------------------------------------------
+# Frames in a dataset
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory, default_region):
+    out = tmp_path_factory.mktemp("ds") / "frames"
+    generate(cfg(*TINY, f"output.dir={out}", "render.depth=true", "render.depth_scale_m=0.002",
+                 "render.appearance.sun.enabled=true", "render.appearance.noise.enabled=true"))
+    return out
+
+
+def test_every_named_frame_exists_and_no_frame_lacks_a_row(rendered):
+    m = json.loads((rendered / "manifest.json").read_text())
+    assert m["sensors"]["camera"]["frames_rendered"] and m["render"]["enabled"]
+    names, dnames, tables = set(), set(), []
+    for s in m["shards"]:
+        t = pq.read_table(rendered / s["path"])
+        tables.append(t)
+        names |= set(t.column("image_name").drop_null().to_pylist())
+        dnames |= set(t.column("depth_name").drop_null().to_pylist())
+    on_disk = {str(p.relative_to(rendered)) for p in (rendered / "data_recordings").rglob("*.png")}
+    assert on_disk == names | dnames and len(names) == len(dnames) == m["summary"]["frames"] > 0
+    assert not list((rendered / "data_recordings").rglob("*.tmp"))
+    import pyarrow as pa
+
+    t = pa.concat_tables(tables)
+    col = {c: np.asarray(t.column(c).to_pylist(), object if c.endswith("name") else float)
+           for c in ("image_name", "depth_name", "timestamp", "flight_id", "tz", "terrain_elevation")}
+    framed = np.array([n is not None for n in col["image_name"]])
+    ts, fid = col["timestamp"][framed], col["flight_id"][framed].astype(int)
+    # At 1 Hz on the 200 Hz rows: rows 0, 200, 400, 600 of each 3 s flight.
+    assert sorted(set(np.round(ts, 6))) == [0.0, 1.0, 2.0, 3.0]
+    assert all(n == f"data_recordings/flight_{i:06d}/frame_{int(round(x)):06d}.png"
+               for n, i, x in zip(col["image_name"][framed], fid, ts))
+    for n, dn, tz, terr in list(zip(*(col[c][framed] for c in ("image_name", "depth_name", "tz", "terrain_elevation"))))[:6]:
+        img = cv2.imread(str(rendered / n), cv2.IMREAD_UNCHANGED)
+        assert img.shape == (240, 320, 3) and img.dtype == np.uint8
+        d = cv2.imread(str(rendered / dn), cv2.IMREAD_UNCHANGED)
+        assert d.shape == (240, 320) and d.dtype == np.uint16
+        # The centre pixel looks (nearly) straight down: its depth is about the height above terrain.
+        assert abs(d[120, 160] * 0.002 - (tz - 0.05 - terr)) < 3.0
+    assert all(set(f["appearance"]) == {"azimuth_deg", "elevation_deg", "sigma"} for f in m["flights"])
+    assert m["render"]["depth"]["scale_m"] == 0.002 and m["sensors"]["camera"]["camera_info"]["K"][0] == 277.19
+    T = np.array(m["sensors"]["camera"]["T_base_sensor"]).reshape(4, 4)
+    np.testing.assert_allclose(T[:3, 2], [0, 0, -1], atol=1e-4)  # the optical axis looks down base_link's −z
+
+
+def test_missing_frames_make_a_rerun_redo_their_shard(rendered, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(rendered, out)
+    m = json.loads((out / "manifest.json").read_text())
+    victim = sorted((out / "data_recordings").rglob("frame_*.png"))[-1]
+    victim.unlink()
+    before = {s["path"]: (out / s["path"]).stat().st_mtime_ns for s in m["shards"]}
+    overrides = [*TINY, f"output.dir={out}", "render.depth=true", "render.depth_scale_m=0.002",
+                 "render.appearance.sun.enabled=true", "render.appearance.noise.enabled=true"]
+    generate(cfg(*overrides))
+    assert victim.exists()
+    after = {s["path"]: (out / s["path"]).stat().st_mtime_ns for s in json.loads((out / "manifest.json").read_text())["shards"]}
+    changed = [k for k in before if before[k] != after[k]]
+    assert len(changed) == 1  # only the shard that named the missing frame was redone
+
+
+def test_render_off_writes_no_frames_and_no_names(tmp_path, default_region):
+    out = tmp_path / "noframes"
+    generate(cfg(*TINY, f"output.dir={out}", "render.enabled=false"))
+    m = json.loads((out / "manifest.json").read_text())
+    assert not m["sensors"]["camera"]["frames_rendered"] and not (out / "data_recordings").exists()
+    t = pq.read_table(out / m["shards"][0]["path"])
+    assert t.column("image_name").null_count == t.num_rows and "depth_name" not in t.column_names
