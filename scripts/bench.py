@@ -9,7 +9,9 @@ Measures, on the default region, for each batch size:
     terrain contact off (the default)
     and on: physics steps/s and rows/s, compile time apart, and the real-time factor
     (simulated flight-seconds per wall second, summed over flights);
-  * optionally (--e2e) the whole job to disk: rows/s written and peak host memory.
+  * the renderer alone (--render-batches): 320×240 frames/s of the JAX ray-march, device time only,
+    and render + PNG writing through the job's worker pool (frames/s on disk);
+  * optionally (--e2e) the whole job to disk: rows/s and frames/s written and peak host memory.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from rfodg_jax import controller, default_region, placement, quadrotor, rollout, terrain
+from rfodg_jax.heightfield import height_at
+from rfodg_jax.render import appearance, frames, raymarch, texture
 from rfodg_jax.sensors import suite
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -78,6 +82,53 @@ def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: fl
             "crashed": crashed}
 
 
+def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: bool) -> dict:
+    """Frames at random poses 40-110 m above the default region (level ± a few degrees, any yaw)."""
+    hf = region.heightfield()
+    scene = raymarch.make_scene(hf, texture.texture_of(region))
+    cam_cfg = suite.SuiteConfig.from_cfg(OmegaConf.load(CONF / "sensors" / "default.yaml"), 200.0, 200.0).camera
+    cam = raymarch.camera_for(cam_cfg)
+    cfg = raymarch.RenderConfig.from_cfg(OmegaConf.load(CONF / "render" / "default.yaml"))
+    rng = np.random.default_rng(0)
+    x0, y0, x1, y1 = hf.bounds_m()
+    x, y = rng.uniform(x0 + 300, x1 - 300, n_frames), rng.uniform(y0 + 300, y1 - 300, n_frames)
+    z = np.asarray(height_at(hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + rng.uniform(40, 110, n_frames)
+    r, pch, yaw = rng.normal(0, 0.05, n_frames), rng.normal(0, 0.05, n_frames), rng.uniform(0, 2 * np.pi, n_frames)
+    q = np.stack([np.cos(r / 2) * np.cos(pch / 2) * np.cos(yaw / 2) + np.sin(r / 2) * np.sin(pch / 2) * np.sin(yaw / 2),
+                  np.sin(r / 2) * np.cos(pch / 2) * np.cos(yaw / 2) - np.cos(r / 2) * np.sin(pch / 2) * np.sin(yaw / 2),
+                  np.cos(r / 2) * np.sin(pch / 2) * np.cos(yaw / 2) + np.sin(r / 2) * np.cos(pch / 2) * np.sin(yaw / 2),
+                  np.cos(r / 2) * np.cos(pch / 2) * np.sin(yaw / 2) - np.sin(r / 2) * np.sin(pch / 2) * np.cos(yaw / 2)], -1)
+    p = jnp.asarray(np.c_[x, y, z], jnp.float32)
+    q = jnp.asarray(q, jnp.float32)
+    looks = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n_frames,)), appearance.to_internal({}))
+    keys = jax.random.split(jax.random.PRNGKey(0), n_frames)
+    call = lambda: raymarch.render_frames(cfg, scene, cam, p, q, looks, keys, vmap_frames=vmap_frames)  # noqa: E731
+    t0 = time.perf_counter()
+    jax.block_until_ready(call())
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(call())
+        times.append(time.perf_counter() - t0)
+    render_s = float(np.median(times))
+    out = {"bench": "render", "batch": n_frames, "vmap_frames": vmap_frames, "compile_s": round(compile_s, 2),
+           "wall_s": round(render_s, 3), "frames_per_s": n_frames / render_s}
+    if write:  # device → host copy, then PNG encoding in the job's worker pool, to a temporary folder
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            rgb = np.asarray(call()["rgb"])
+            with frames.FrameWriter(d, cfg.png_workers, cfg.png_compression, max_pending=4 * n_frames) as w:
+                for i in range(n_frames):
+                    w.submit(f"f/frame_{i:06d}.png", rgb[i])
+                w.drain()
+            wall = time.perf_counter() - t0
+            size = sum(f.stat().st_size for f in Path(d, "f").iterdir())
+        out.update({"render_png_wall_s": round(wall, 3), "render_png_frames_per_s": n_frames / wall,
+                    "png_kb_per_frame": size / n_frames / 1024, "png_workers": cfg.png_workers or os.cpu_count()})
+    return out
+
+
 def bench_e2e(flights: int, seconds: float) -> dict:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "ds"
@@ -95,6 +146,7 @@ def bench_e2e(flights: int, seconds: float) -> dict:
     rows = m["summary"]["rows"]
     return {"bench": "e2e", "batch": flights, "sim_seconds": seconds, "wall_s": round(wall, 2),
             "job_s": m["summary"]["wall_time_s"], "rows_per_s": rows / wall, "rows": rows,
+            "frames": m["summary"]["frames"], "frames_per_s": m["summary"]["frames"] / wall,
             "shard_bytes_per_row": size / rows, "peak_host_mb": peak_kb / 1024}
 
 
@@ -106,6 +158,10 @@ def main():
     ap.add_argument("--contact", choices=["off", "on", "both"], default="both")
     ap.add_argument("--contact-max-batch", type=int, default=1 << 30, help="skip contact runs above this batch")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--render-batches", type=int, nargs="*", default=[64, 256], help="frame counts for the renderer")
+    ap.add_argument("--render-vmap", type=int, default=None,
+                    help="frames side by side (default: 1 on CPU, min(batch, 1024) on GPU)")
+    ap.add_argument("--no-png", action="store_true", help="renderer alone, without the PNG writing run")
     ap.add_argument("--e2e", type=int, nargs="*", default=[], help="flight counts for end-to-end runs to disk")
     ap.add_argument("--e2e-seconds", type=float, default=60.0)
     ap.add_argument("--json", type=Path, default=Path("bench_results") / f"bench-{platform.node()}.json")
@@ -123,17 +179,29 @@ def main():
             results.append(r)
             print(f"  rollout batch={b:>6} contact={contact!s:5} {r['steps_per_s']:.3g} steps/s "
                   f"(compile {r['compile_s']} s)", flush=True)
+    for n in a.render_batches:
+        v = a.render_vmap or (1 if jax.default_backend() == "cpu" else min(n, 1024))
+        r = bench_render(region, n, v, a.repeats, not a.no_png)
+        results.append(r)
+        print(f"  render frames={n} {r['frames_per_s']:.3g} frames/s, with PNG {r.get('render_png_frames_per_s', float('nan')):.3g}",
+              flush=True)
     for n in a.e2e:
         r = bench_e2e(n, a.e2e_seconds)
         results.append(r)
-        print(f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s wall {r['wall_s']} s", flush=True)
+        print(f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s {r['frames_per_s']:.3g} frames/s wall {r['wall_s']} s", flush=True)
 
     dev = device_name()
     print(f"\ndevice: {dev}   jax {jax.__version__}   host cores: {len(os.sched_getaffinity(0))}")
     print(f"{'bench':8} {'batch':>7} {'contact':>7} {'steps/s':>10} {'rows/s':>10} {'RTF':>9} {'compile s':>9} {'wall s':>7}")
-    for r in results:
+    for r in (r for r in results if r["bench"] != "render"):
         print(f"{r['bench']:8} {r['batch']:>7} {str(r.get('terrain_contact', '-')):>7} {r.get('steps_per_s', float('nan')):>10.3g} "
               f"{r['rows_per_s']:>10.3g} {r.get('real_time_factor', float('nan')):>9.3g} {r.get('compile_s', '-')!s:>9} {r['wall_s']:>7}")
+    rr = [r for r in results if r["bench"] == "render"]
+    if rr:
+        print(f"\n{'render':8} {'frames':>7} {'vmap':>5} {'frames/s':>10} {'+PNG f/s':>9} {'KB/frame':>8} {'compile s':>9}")
+        for r in rr:
+            print(f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['frames_per_s']:>10.3g} "
+                  f"{r.get('render_png_frames_per_s', float('nan')):>9.3g} {r.get('png_kb_per_frame', float('nan')):>8.1f} {r['compile_s']:>9}")
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps({"device": dev, "jax": jax.__version__, "results": results}, indent=1))
     print(f"\nwrote {a.json}")

@@ -266,7 +266,8 @@ def test_sensor_columns_are_consistent_with_truth(dataset):
     with_frame = np.flatnonzero([n is not None for n in names])
     np.testing.assert_allclose(d["timestamp"][with_frame] % 1.0, 0.0)  # 1 Hz trigger on the row grid
     assert len(set(names[with_frame])) == len(with_frame)  # unique
-    assert m["sensors"]["camera"]["frames_rendered"] is False
+    assert m["sensors"]["camera"]["frames_rendered"] is True
+    assert all((dataset / n).exists() for n in names[with_frame])
 
 
 def test_interrupted_run_looks_incomplete_and_resumes(dataset, tmp_path, monkeypatch):

@@ -12,7 +12,7 @@ import pytest
 from conftest import sensor_suite
 from test_generate import TINY, cfg
 
-from rfodg_jax import default_region, terrain
+from rfodg_jax import terrain
 from rfodg_jax.heightfield import height_at, make_heightfield
 from rfodg_jax.pipeline import generate
 from rfodg_jax.render import appearance as app
@@ -97,7 +97,6 @@ def test_painted_points_appear_at_their_projected_pixels(terrain_kind, distortio
     dx, tex_res, n_tex = 10.0, 0.5, 2001  # 1 km square, texture at 0.5 m
     yy, xx = np.mgrid[0:101, 0:101] * dx - 500.0
     z = 800.0 + (0.0 if terrain_kind == "flat" else 1.0) * (25 * np.sin(xx / 90.0) * np.cos(yy / 70.0) + 0.02 * xx)
-    rng = np.random.default_rng(0)
     overrides = {} if distortion is None else {"camera.distortion": distortion}
     cam_cfg = sensor_suite(**overrides).camera
     cam = rm.camera_for(cam_cfg)
