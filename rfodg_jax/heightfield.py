@@ -72,13 +72,16 @@ def inside(hf: Heightfield, x_m, y_m, margin_m=0.0):
     )
 
 
-def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 128, n_refine: int = 24):
+def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 128, n_refine: int = 24,
+             early_exit: bool = False):
     """Ray parameter t of the first intersection of origin_m + t·direction with the bilinear
     terrain surface, for t in [t_min, t_max] (t is in units of |direction|: metres for a unit
     direction, z-depth for a camera ray whose optical-z component is 1).
 
-    The ray is sampled at ``n_steps`` even steps over [t_min, t_max] until a sample lies at or below
-    the surface (a while loop, so a batch stops as soon as all its rays have hit), then the crossing
+    The ray is sampled at ``n_steps`` even steps over [t_min, t_max] for the first sample at or below
+    the surface — all at once, or with ``early_exit`` in a while loop that stops as soon as every ray
+    of the batch has hit (the renderer's many rays gain; inside the physics scan on a GPU, where
+    each loop turn costs a host round trip, the vectorised form is faster) — then the crossing
     in that step is refined by bisection (``n_refine`` halvings) and a last linear interpolation of
     the gap. A ray can miss only a feature thinner than one step along it. MJX's own ray has no
     heightfield case, hence this. Returns (t, hit): t is NaN where the ray finds no terrain inside
@@ -97,16 +100,22 @@ def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 
 
     starts_below = gap(t_min) <= 0.0
 
-    def more(c):
-        i, found = c
-        return (i < n_steps) & ~found
+    if early_exit:
+        def more(c):
+            i, found = c
+            return (i < n_steps) & ~found
 
-    def march(c):
-        i, _ = c
-        return i + 1, gap(t_min + i.astype(jnp.float32) * step) <= 0.0
+        def march(c):
+            i, _ = c
+            return i + 1, gap(t_min + i.astype(jnp.float32) * step) <= 0.0
 
-    i, found = jax.lax.while_loop(more, march, (jnp.int32(1), starts_below))
-    hi = t_min + (i - 1).astype(jnp.float32) * step  # first sample at or below the surface
+        i, found = jax.lax.while_loop(more, march, (jnp.int32(1), starts_below))
+        k = i - 1
+    else:
+        under = jax.vmap(gap)(t_min + jnp.arange(n_steps, dtype=jnp.float32) * step) <= 0.0
+        found = jnp.any(under)
+        k = jnp.argmax(under)
+    hi = t_min + k.astype(jnp.float32) * step  # first sample at or below the surface
     lo = jnp.maximum(hi - step, t_min)
 
     def bisect(_, lh):

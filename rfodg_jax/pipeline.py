@@ -352,10 +352,11 @@ def generate(cfg: DictConfig) -> Path:
     render_stage = writer = None
     if s.rendering:
         planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in n_rows))
-        chunk = max(1, min(s.render.batch_frames, 1 << max(planned - 1, 0).bit_length()))  # few compiled shapes
+        cap = s.render.batch_frames or (64 if jax.default_backend() == "cpu" else 1024)
+        chunk = max(1, min(cap, 1 << max(planned - 1, 0).bit_length()))  # few compiled shapes
         vmap_frames = s.vmap_frames or (1 if jax.default_backend() == "cpu" else chunk)
         fbar = tqdm(total=planned, unit="frame", desc="frames", disable=not s.progress, dynamic_ncols=True, position=1)
-        writer = frames_io.FrameWriter(out, s.render.png_workers, s.render.png_compression, max_pending=4 * chunk,
+        writer = frames_io.FrameWriter(out, s.render.png_workers, s.render.png_compression, max_pending=2 * chunk,
                                        on_done=fbar.update)
         scene = raymarch.make_scene(hf, texture.texture_of(region))
         render_stage = stage.RenderStage(s.render, s.sensors.camera, scene, raymarch.camera_for(s.sensors.camera),

@@ -178,11 +178,15 @@ def _assert_nothing_written(out):
     ("trajectory.num_flights=0", ConfigError, "trajectory.num_flights must be a positive integer"),
     ("trajectory.radius_m=[3000,4000]", PlacementError, "could not place"),
     ("physics.rate_hz=250", ConfigError, "integer multiple"),
+    ("render.march_steps=2", ConfigError, "render.march_steps must be in"),
+    ("render.depth_scale_m=0", ConfigError, "render.depth_scale_m must be in"),
+    ("render.appearance.haze.enabled=true render.appearance.haze.visibility_km=[5,1]", ConfigError,
+     "render.appearance.haze.visibility_km must satisfy"),
 ])
 def test_bad_config_is_a_clear_error_with_no_output(tmp_path, override, error, text, default_region):
     out = tmp_path / "never"
     with pytest.raises(error, match=text.replace("[", r"\[")):
-        generate(cfg(*TINY, override, f"output.dir={out}"))
+        generate(cfg(*TINY, *override.split(), f"output.dir={out}"))
     _assert_nothing_written(out)
 
 

@@ -160,6 +160,20 @@ def test_flat_ground_depth_and_footprint():
     assert abs(np.linalg.norm(g_left - g_right) - width_m * 319 / 320) < 0.01
 
 
+def test_another_resolution_and_principal_point():
+    """A 64 × 48 camera with an off-centre principal point: the image has that shape and the ray
+    through (cx, cy) is the optical axis."""
+    cam_cfg = sensor_suite(**{"camera.width": 64, "camera.height": 48, "camera.fx": 50.0, "camera.fy": 55.0,
+                              "camera.cx": 30.0, "camera.cy": 20.0}).camera
+    cam = rm.camera_for(cam_cfg)
+    z = np.full((21, 21), 500.0, np.float32)
+    scene = scene_of(z, 50.0, np.full((500, 500, 3), 60, np.uint8), 2.0)
+    img = np.asarray(render(CFG, scene, cam, [0.0, 0.0, 540.0], [1.0, 0, 0, 0])["rgb"][0])
+    assert img.shape == (48, 64, 3)
+    np.testing.assert_allclose(np.asarray(cam.rays_opt[20, 30]), [0.0, 0.0, 1.0], atol=1e-7)
+    np.testing.assert_allclose(np.asarray(cam.rays_opt[0, 0]), [-30.0 / 50.0, -20.0 / 55.0, 1.0], atol=1e-6)
+
+
 def test_a_ridge_hides_the_valley_behind_it():
     dx = 5.0
     yy, xx = np.mgrid[0:201, 0:201] * dx - 500.0

@@ -7,7 +7,7 @@ march_steps: 16           # samples over the stretch of a ray that can meet terr
 refine_steps: 6           # bisections of the step that crosses the surface
 max_depth_m: 5000.0       # rays longer than this see sky
 sky_rgb: [0.80, 0.86, 0.93]
-batch_frames: 64          # frames per device call (64 ≈ 0.3 GB of device memory)
+batch_frames: null        # frames per device call (≈ 5 MB of device memory each); null: 64 on CPU, 1024 on GPU
 vmap_frames: null         # frames rendered side by side; null: 1 on CPU (cache-friendly), batch_frames on GPU
 png_workers: 0            # PNG encoder threads; 0: one per CPU core
 png_compression: 1        # OpenCV PNG compression 0-9 (lossless at every level; 1 is fast)

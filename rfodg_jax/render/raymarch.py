@@ -38,7 +38,7 @@ class RenderConfig:
     refine_steps: int = 12  # bisections of the step that crosses the surface
     max_depth_m: float = 5000.0  # rays longer than this (z-depth) see sky
     sky_rgb: tuple = (0.80, 0.86, 0.93)
-    batch_frames: int = 64  # frames rendered at once: bounds device memory (≈ 3.5 MB per frame)
+    batch_frames: int = 0  # frames per device call (bounds device memory); 0: 64 on CPU, 1024 on GPU
     png_workers: int = 0  # PNG encoders; 0: one per CPU core
     png_compression: int = 1  # cv2.IMWRITE_PNG_COMPRESSION 0–9 (lossless at every level)
     appearance: app.AppearanceConfig = app.AppearanceConfig()
@@ -67,7 +67,7 @@ class RenderConfig:
             enabled=bool(c.get("enabled", True)), depth=bool(c.get("depth", False)),
             depth_scale_m=num("depth_scale_m", 1e-6, 10.0), march_steps=num("march_steps", 8, 100000, int),
             refine_steps=num("refine_steps", 0, 64, int), max_depth_m=num("max_depth_m", 1.0, 1e7),
-            sky_rgb=sky, batch_frames=num("batch_frames", 1, 1 << 20, int), png_workers=num("png_workers", 0, 1024, int),
+            sky_rgb=sky, batch_frames=num("batch_frames", 0, 1 << 20, int) if c.get("batch_frames") is not None else 0, png_workers=num("png_workers", 0, 1024, int),
             png_compression=num("png_compression", 0, 9, int),
             appearance=app.AppearanceConfig.from_cfg(c.get("appearance")))
 
@@ -203,7 +203,7 @@ def render_frame(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, lo
 
     def one_ray(d):
         t0, t1 = local_limits(cfg, scene, o, d)
-        return ray_cast(scene.hf, o, d, t0, t1, n_steps=cfg.march_steps, n_refine=cfg.refine_steps)
+        return ray_cast(scene.hf, o, d, t0, t1, n_steps=cfg.march_steps, n_refine=cfg.refine_steps, early_exit=True)
 
     t, ok = jax.vmap(one_ray)(d)
     p = o + jnp.where(ok, t, 0.0)[:, None] * d
