@@ -8,6 +8,7 @@ defaults:
   - physics: default
   - sensors: default
   - render: default
+  - mission: default
   - output: default
   - override hydra/job_logging: stdout
   - _self_

@@ -26,6 +26,7 @@ from rfodg_jax import controller as ctl
 from rfodg_jax import manifest as mf
 from rfodg_jax import default_region, placement, quadrotor, rollout, terrain
 from rfodg_jax.errors import ConfigError, OutputError
+from rfodg_jax.missions.flights import MissionConfig, plan_flights
 from rfodg_jax.overview import draw_overview
 from rfodg_jax.sensors import suite
 from rfodg_jax.sensors.camera import frame_rows, image_names
@@ -83,7 +84,8 @@ class Settings:
     first_flight_id: int
     duration_s: float | None
     loops: float | None
-    placement: placement.PlacementConfig
+    placement: placement.PlacementConfig | None  # parametric flights
+    mission: MissionConfig | None  # trajectory=mission
     vehicle: quadrotor.QuadrotorParams
     controller: ctl.ControllerConfig
     physics_rate_hz: float
@@ -131,7 +133,11 @@ class Settings:
 
         duration = pos_float(t.get("duration_s"), "trajectory.duration_s", allow_none=True)
         loops = pos_float(t.get("loops"), "trajectory.loops", allow_none=True)
-        if (duration is None) == (loops is None):
+        is_mission = t.get("name") == "mission"
+        if is_mission:
+            if loops is not None:
+                raise ConfigError("trajectory.loops has no meaning for a mission; use trajectory.duration_s to cut it")
+        elif (duration is None) == (loops is None):
             raise ConfigError("set exactly one of trajectory.duration_s and trajectory.loops (the other to null)")
         rate = pos_float(ph.rate_hz, "physics.rate_hz")
         row_rate = pos_float(out.row_rate_hz, "output.row_rate_hz")
@@ -164,7 +170,9 @@ class Settings:
             vmap_frames = pos_int(vmap_frames, "render.vmap_frames")
         return cls(
             seed=seed, num_flights=pos_int(t.num_flights, "trajectory.num_flights"), first_flight_id=first,
-            duration_s=duration, loops=loops, placement=placement.PlacementConfig.from_cfg(t),
+            duration_s=duration, loops=loops,
+            placement=None if is_mission else placement.PlacementConfig.from_cfg(t),
+            mission=MissionConfig.from_cfg(cfg.get("mission")) if is_mission else None,
             vehicle=quadrotor.QuadrotorParams.from_cfg(cfg.vehicle), controller=ctl.ControllerConfig.from_cfg(cfg.controller),
             physics_rate_hz=rate, row_rate_hz=row_rate, terrain_contact=bool(ph.terrain_contact),
             touch_tolerance_m=touch_tol, batch_size=bs, chunk_rows=chunk_rows,
@@ -276,7 +284,11 @@ def generate(cfg: DictConfig) -> Path:
     t_start = time.time()
     s = Settings.from_cfg(cfg)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True)
-    fp = mf.fingerprint(cfg_dict)
+    fp_input = cfg_dict
+    if s.mission is not None and Path(s.mission.file).expanduser().is_file():
+        # the plan's content, not just its path, makes the dataset: an edited plan is a new dataset
+        fp_input = {**cfg_dict, "mission_sha256": sha256_of(Path(s.mission.file).expanduser())}
+    fp = mf.fingerprint(fp_input)
     try:
         done, replace = inspect_output(s.out_dir, fp, s.overwrite)
     except _AlreadyComplete:
@@ -290,11 +302,26 @@ def generate(cfg: DictConfig) -> Path:
              region.source_dem, g.nx, g.ny, g.res_m, g.nx * g.res_m, g.ny * g.res_m, region.dem_m.min(),
              region.dem_m.max(), region.nodata_filled, region.source_ortho or "shaded relief")
     ids = s.first_flight_id + np.arange(s.num_flights, dtype=np.int64)
-    trajs, info = placement.place_flights(s.seed, ids, hf, s.placement)
-    durations = flight_durations(s, trajs)
+    mission_block = None
+    if s.mission is not None:
+        trajs, info, durations, records, mission_block = plan_flights(s.mission, region, s.seed, ids)
+        if s.duration_s is not None:
+            durations = np.minimum(durations, s.duration_s)
+        for w in mission_block["warnings"]:
+            log.warning("%s", w)
+        low = int((info["min_agl_m"] < 0).sum())
+        if low:
+            log.warning("%d of %d mission flights dip below the terrain along their reference (lowest %.1f m above "
+                        "it): they will crash; raise their altitudes or use terrain-relative ones", low, len(ids),
+                        float(info["min_agl_m"].min()))
+        log.info("mission %s: %d flight(s) of %.0f-%.0f s", mission_block["file"], len(ids), durations.min(), durations.max())
+    else:
+        trajs, info = placement.place_flights(s.seed, ids, hf, s.placement)
+        durations = flight_durations(s, trajs)
+        records = [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))]
+        log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
+                 s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
     n_rows = np.floor(durations * s.row_rate_hz + 1e-6).astype(np.int64) + 1
-    log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
-             s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
 
     flight_keys = placement.flight_keys(s.seed, ids)
     looks_rec, looks = stage.draw_appearances(s.render.appearance, flight_keys)
@@ -334,9 +361,12 @@ def generate(cfg: DictConfig) -> Path:
         "rows": {"rate_hz": s.row_rate_hz, "sorted_by": ["flight_id", "timestamp"]},
         "sensors": sensors_manifest, "tf": tf,
         "render": {**s.render.manifest(), "enabled": s.rendering},
-        "flights": [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))],
+        "flights": [{"flight_id": int(ids[i]), **{k: v for k, v in records[i].items() if k != "flight_id"},
+                     "duration": float(durations[i])} for i in range(len(ids))],
         "shards": [],
     }
+    if mission_block is not None:
+        manifest["mission"] = mission_block
     # The journal first: a run killed from here on leaves a folder that a rerun can take up.
     write_json_atomic(out / "manifest.json", manifest)
     terrain.write_region(region, out / "region")

@@ -14,7 +14,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from rfodg_jax import waypoint_path
 from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.waypoint_path import WaypointPath
 
 CIRCLE, LEMNISCATE = 0, 1
 KIND_NAMES = {CIRCLE: "circle", LEMNISCATE: "lemniscate"}
@@ -65,14 +67,18 @@ def basis_from_normal(normal, heading_rad=0.0):
     return n, v1, v2
 
 
-def position(traj: Parametric, t_s):
-    """p(t) in the world frame (m) for scalar time t_s (s) since the flight's start."""
+def position(traj, t_s):
+    """p(t) in the world frame (m) for scalar time t_s (s) since the flight's start: the paper's
+    equation for a :class:`Parametric` flight, the piecewise polynomial for a mission
+    (:class:`rfodg_jax.waypoint_path.WaypointPath`)."""
+    if isinstance(traj, WaypointPath):
+        return waypoint_path.position(traj, t_s)
     k = jnp.where(traj.kind == LEMNISCATE, 2.0, 1.0)
     wt = traj.omega_radps * t_s
     return traj.center_m + traj.radius_m * (jnp.cos(wt) * traj.v1 + jnp.sin(k * wt) * traj.v2)
 
 
-def derivatives(traj: Parametric, t_s):
+def derivatives(traj, t_s):
     """(p, v, a, j) at t_s, by nested forward-mode differentiation of :func:`position`."""
     one = jnp.ones_like(t_s)
     d1 = lambda t: jax.jvp(lambda s: position(traj, s), (t,), (one,))  # noqa: E731  (p, v)
@@ -81,10 +87,14 @@ def derivatives(traj: Parametric, t_s):
     return p, v, a, j
 
 
-def reference(traj: Parametric, t_s) -> Reference:
+def reference(traj, t_s) -> Reference:
     """Reference with yaw along the horizontal velocity (nose-forward flight, as a mapping
-    survey flies) and its rate from the velocity and acceleration."""
+    survey flies) and its rate from the velocity and acceleration; a mission carries its own yaw
+    profile (which also turns during stops, where the velocity has no direction)."""
     p, v, a, j = derivatives(traj, t_s)
+    if isinstance(traj, WaypointPath):
+        yaw, yaw_rate = jax.jvp(lambda s: waypoint_path.yaw(traj, s), (t_s,), (jnp.ones_like(t_s),))
+        return Reference(p, v, a, j, yaw, yaw_rate)
     vh2 = v[0] ** 2 + v[1] ** 2
     yaw = jnp.arctan2(v[1], v[0])
     yaw_rate = jnp.where(vh2 > 1e-6, (v[0] * a[1] - v[1] * a[0]) / jnp.maximum(vh2, 1e-6), 0.0)

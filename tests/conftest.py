@@ -107,6 +107,33 @@ def sensor_suite(physics_rate_hz=200.0, row_rate_hz=200.0, **overrides):
 BATCH = 8
 CHUNK = 400
 
+# A tiny job: 6 flights of 3 s in shards of 4 (two shards), quiet.
+TINY = ["trajectory.num_flights=6", "trajectory.duration_s=3", "output.flights_per_shard=4", "physics.batch_size=4",
+        "physics.chunk_s=1", "output.progress=false"]
+# ... with frames, depth (at 2 mm, so the default heights fit 16 bits) and two appearance variations.
+FRAMES = [*TINY, "render.depth=true", "render.depth_scale_m=0.002", "render.appearance.sun.enabled=true",
+          "render.appearance.noise.enabled=true"]
+
+
+def cfg(*overrides):
+    """The job's Hydra config composed with overrides (real Hydra, the repository's conf/)."""
+    from hydra import compose, initialize_config_dir
+
+    from rfodg_jax.cli import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+@pytest.fixture(scope="session")
+def rendered(tmp_path_factory, default_region):
+    """A tiny dataset with frames and depth, generated once per session (treat as read-only)."""
+    from rfodg_jax.pipeline import generate
+
+    out = tmp_path_factory.mktemp("ds") / "frames"
+    generate(cfg(*FRAMES, f"output.dir={out}"))
+    return out
+
 
 def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None, sensors=None, seed=0):
     """Fly a batch of BATCH trajectories for ``seconds`` at 200 Hz; returns rows as NumPy (T, B, ...)."""

@@ -10,23 +10,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import rasterio
-from conftest import REPO, hills, write_tif
-from hydra import compose, initialize_config_dir
+from conftest import REPO, TINY, cfg, hills, write_tif
 
-from rfodg_jax.cli import CONF_DIR
 from rfodg_jax.columns import PAPER_COLUMNS
 from rfodg_jax.errors import ConfigError, OutputError, PlacementError, TerrainError
 from rfodg_jax.geo import WorldFrame
 from rfodg_jax.pipeline import generate
-
-TINY = ["trajectory.num_flights=6", "trajectory.duration_s=3", "output.flights_per_shard=4", "physics.batch_size=4",
-        "physics.chunk_s=1", "output.progress=false"]
-
-
-def cfg(*overrides):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
-
 
 def shard_hashes(out):
     return {r["path"]: r["sha256"] for r in json.loads((out / "manifest.json").read_text())["shards"]}

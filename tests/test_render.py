@@ -9,8 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import sensor_suite
-from test_generate import TINY, cfg
+from conftest import FRAMES, TINY, cfg, sensor_suite
 
 from rfodg_jax import terrain
 from rfodg_jax.heightfield import height_at, make_heightfield
@@ -296,14 +295,6 @@ def test_appearance_variations_change_frames_reproducibly(default_scene):
 # ------------------------------------------------------------------------------------------------
 # Frames in a dataset
 
-@pytest.fixture(scope="module")
-def rendered(tmp_path_factory, default_region):
-    out = tmp_path_factory.mktemp("ds") / "frames"
-    generate(cfg(*TINY, f"output.dir={out}", "render.depth=true", "render.depth_scale_m=0.002",
-                 "render.appearance.sun.enabled=true", "render.appearance.noise.enabled=true"))
-    return out
-
-
 def test_every_named_frame_exists_and_no_frame_lacks_a_row(rendered):
     m = json.loads((rendered / "manifest.json").read_text())
     assert m["sensors"]["camera"]["frames_rendered"] and m["render"]["enabled"]
@@ -349,9 +340,7 @@ def test_missing_frames_make_a_rerun_redo_their_shard(rendered, tmp_path):
     victim = sorted((out / "data_recordings").rglob("frame_*.png"))[-1]
     victim.unlink()
     before = {s["path"]: (out / s["path"]).stat().st_mtime_ns for s in m["shards"]}
-    overrides = [*TINY, f"output.dir={out}", "render.depth=true", "render.depth_scale_m=0.002",
-                 "render.appearance.sun.enabled=true", "render.appearance.noise.enabled=true"]
-    generate(cfg(*overrides))
+    generate(cfg(*FRAMES, f"output.dir={out}"))
     assert victim.exists()
     after = {s["path"]: (out / s["path"]).stat().st_mtime_ns for s in json.loads((out / "manifest.json").read_text())["shards"]}
     changed = [k for k in before if before[k] != after[k]]

@@ -1,0 +1,75 @@
+"""Reading a dataset back: its manifest, its flights' rows, its frames. The I/O edge for export and
+the training loaders; needs nothing but pyarrow and OpenCV.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from rfodg_jax.errors import RfodgError
+
+
+class DatasetError(RfodgError):
+    """A folder that is not a complete, readable rfodg-jax dataset."""
+
+
+class Dataset:
+    """A dataset folder: ``manifest`` (dict) and per-flight row tables."""
+
+    def __init__(self, root, require_complete: bool = True):
+        self.root = Path(root).expanduser().resolve()
+        man = self.root / "manifest.json"
+        if not man.is_file():
+            raise DatasetError(f"{self.root} holds no rfodg-jax dataset (no manifest.json)")
+        try:
+            self.manifest = json.loads(man.read_text())
+        except ValueError as e:
+            raise DatasetError(f"{man} is not valid JSON: {e}") from None
+        if require_complete and not self.manifest.get("complete"):
+            raise DatasetError(f"{self.root}: the dataset is incomplete (an interrupted run); rerun the same "
+                               "generate command to finish it")
+        self._shard_of = {fid: s["path"] for s in self.manifest.get("shards", []) for fid in s["flight_ids"]}
+
+    @property
+    def flight_ids(self) -> list[int]:
+        return sorted(self._shard_of)
+
+    @property
+    def row_rate_hz(self) -> float:
+        return float(self.manifest["rows"]["rate_hz"])
+
+    def sensor(self, name: str) -> dict:
+        return self.manifest["sensors"][name]
+
+    def flight(self, flight_id: int, columns=None) -> pa.Table:
+        """The rows of one flight, sorted by timestamp."""
+        if flight_id not in self._shard_of:
+            raise DatasetError(f"{self.root}: no flight {flight_id} (flights {self.flight_ids[:3]}…{self.flight_ids[-1:]})")
+        path = self.root / self._shard_of[flight_id]
+        return pq.read_table(path, columns=columns, filters=[("flight_id", "=", int(flight_id))])
+
+    def flight_arrays(self, flight_id: int, columns=None) -> dict:
+        """{column: NumPy array} of one flight (strings as object arrays, nulls as None)."""
+        t = self.flight(flight_id, columns)
+        out = {}
+        for name in t.column_names:
+            col = t.column(name)
+            if pa.types.is_string(col.type):
+                out[name] = np.asarray(col.to_pylist(), dtype=object)
+            else:
+                out[name] = col.to_numpy(zero_copy_only=False)
+        return out
+
+    def image(self, rel_path: str) -> np.ndarray:
+        """An RGB frame (H, W, 3) uint8, or a depth frame (H, W) uint16 as stored."""
+        p = self.root / rel_path
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise DatasetError(f"frame {p} is missing or not a readable PNG")
+        return img[..., ::-1].copy() if img.ndim == 3 else img

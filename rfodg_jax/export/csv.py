@@ -1,0 +1,26 @@
+"""The paper's CSV: one file per flight, its 21 columns in its order (as OS-RFODG writes them)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pyarrow.csv as pacsv
+
+from rfodg_jax.columns import PAPER_COLUMNS
+from rfodg_jax.dataset import Dataset
+
+
+def export_csv(ds: Dataset, out_dir, flight_ids=None) -> list[Path]:
+    """``out_dir/flight_NNNNNN.csv`` per flight; empty ``image_name`` on rows without a frame."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for fid in flight_ids if flight_ids is not None else ds.flight_ids:
+        table = ds.flight(fid, PAPER_COLUMNS).select(PAPER_COLUMNS)
+        path = out_dir / f"flight_{fid:06d}.csv"
+        tmp = path.with_name(path.name + ".tmp")
+        pacsv.write_csv(table, tmp, pacsv.WriteOptions(quoting_style="needed"))
+        os.replace(tmp, path)
+        written.append(path)
+    return written

@@ -1,0 +1,59 @@
+"""KML tracks (Google Earth, QGIS): per flight the true path and the GPS track, absolute altitude."""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from rfodg_jax.dataset import Dataset
+
+KML_NS = "http://www.opengis.net/kml/2.2"
+
+
+def _coords(lon, lat, alt, step: int) -> str:
+    ok = np.isfinite(lon) & np.isfinite(lat) & np.isfinite(alt)
+    idx = np.flatnonzero(ok)[::step]
+    return " ".join(f"{lon[i]:.8f},{lat[i]:.8f},{alt[i]:.2f}" for i in idx)
+
+
+def flight_kml(ds: Dataset, flight_id: int, every_s: float = 1.0) -> ET.ElementTree:
+    a = ds.flight_arrays(flight_id, ["timestamp", "gt_longitude", "gt_latitude", "gt_amsl", "longitude", "latitude",
+                                     "gps_altitude", "gps_stamp"])
+    step = max(1, int(round(every_s * ds.row_rate_hz)))
+    ET.register_namespace("", KML_NS)
+    kml = ET.Element(f"{{{KML_NS}}}kml")
+    doc = ET.SubElement(kml, f"{{{KML_NS}}}Document")
+    ET.SubElement(doc, f"{{{KML_NS}}}name").text = f"{ds.root.name} flight {flight_id}"
+    for sid, colour in (("truth", "ff00ff00"), ("gps", "ff0000ff")):
+        st = ET.SubElement(doc, f"{{{KML_NS}}}Style", id=sid)
+        ls = ET.SubElement(st, f"{{{KML_NS}}}LineStyle")
+        ET.SubElement(ls, f"{{{KML_NS}}}color").text = colour
+        ET.SubElement(ls, f"{{{KML_NS}}}width").text = "2"
+    # GPS: one vertex per fix (the rows hold each fix until the next).
+    new_fix = np.r_[True, np.diff(np.nan_to_num(a["gps_stamp"], nan=-1.0)) != 0]
+    tracks = [("true path", "#truth", a["gt_longitude"], a["gt_latitude"], a["gt_amsl"], step),
+              ("GPS track", "#gps", a["longitude"][new_fix], a["latitude"][new_fix], a["gps_altitude"][new_fix], 1)]
+    for name, style, lon, lat, alt, st in tracks:
+        pm = ET.SubElement(doc, f"{{{KML_NS}}}Placemark")
+        ET.SubElement(pm, f"{{{KML_NS}}}name").text = name
+        ET.SubElement(pm, f"{{{KML_NS}}}styleUrl").text = style
+        line = ET.SubElement(pm, f"{{{KML_NS}}}LineString")
+        ET.SubElement(line, f"{{{KML_NS}}}altitudeMode").text = "absolute"
+        ET.SubElement(line, f"{{{KML_NS}}}coordinates").text = _coords(lon, lat, alt, st)
+    return ET.ElementTree(kml)
+
+
+def export_kml(ds: Dataset, out_dir, flight_ids=None, every_s: float = 1.0) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for fid in flight_ids if flight_ids is not None else ds.flight_ids:
+        path = out_dir / f"flight_{fid:06d}.kml"
+        tmp = path.with_name(path.name + ".tmp")
+        flight_kml(ds, fid, every_s).write(tmp, encoding="UTF-8", xml_declaration=True)
+        os.replace(tmp, path)
+        written.append(path)
+    return written

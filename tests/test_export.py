@@ -1,0 +1,169 @@
+"""Data out: the paper's CSV, ROS 2 bags (read back with rosbags and with the mcap reader), KML
+tracks, the training loaders and the export command, all on a real generated dataset."""
+
+import json
+import shutil
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pyarrow.csv as pacsv
+import pytest
+
+from rfodg_jax.columns import PAPER_COLUMNS
+from rfodg_jax.dataset import Dataset, DatasetError
+from rfodg_jax.export import cli, csv, kml, rosbag
+from rfodg_jax.loaders import IMU, FrameDataset, sequence_batches
+
+
+@pytest.fixture(scope="module")
+def ds(rendered):
+    return Dataset(rendered)
+
+
+def test_csv_is_the_papers_21_columns_per_flight(ds, tmp_path):
+    paths = csv.export_csv(ds, tmp_path)
+    assert [p.name for p in paths] == [f"flight_{f:06d}.csv" for f in ds.flight_ids]
+    t = pacsv.read_csv(paths[2])
+    assert t.column_names == PAPER_COLUMNS
+    rows = ds.flight_arrays(ds.flight_ids[2])
+    for c in PAPER_COLUMNS:
+        if c == "image_name":
+            got = [v or None for v in t.column(c).to_pylist()]
+            assert got == list(rows[c])
+        else:
+            np.testing.assert_allclose(t.column(c).to_numpy(zero_copy_only=False).astype(float), rows[c].astype(float),
+                                       rtol=1e-6, atol=1e-9, equal_nan=True)
+
+
+def _read_bag(path):
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    msgs = {}
+    with Reader(path) as r:
+        for conn, stamp, raw in r.messages():
+            msgs.setdefault(conn.topic, []).append((stamp, ts.deserialize_cdr(raw, conn.msgtype)))
+    return msgs
+
+
+def test_rosbag_round_trip_equals_the_rows(ds, tmp_path):
+    fid = ds.flight_ids[1]
+    counts = rosbag.write_flight_bag(ds, fid, tmp_path / "bag")
+    msgs = _read_bag(tmp_path / "bag")
+    a = ds.flight_arrays(fid)
+    assert {k: len(v) for k, v in msgs.items()} == counts
+    n = len(a["timestamp"])
+    assert counts["/tf"] == counts["/ground_truth/odom"] == n
+    assert counts["/imu/data"] == len(np.unique(a["imu_stamp"]))
+    for topic, col in (("/gps/fix", "gps_stamp"), ("/baro/pressure", "baro_stamp"), ("/lidar/range", "lidar_stamp")):
+        stamps = np.unique(a[col][np.isfinite(a[col])])
+        assert counts[topic] == len(stamps)
+        got = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in msgs[topic]])
+        np.testing.assert_allclose(got, stamps, atol=1e-9)  # sim-time stamps, the sensor's own
+        np.testing.assert_allclose([s * 1e-9 for s, _ in msgs[topic]], stamps, atol=1e-9)
+    # Values: the IMU sample of row 37, the GPS fix and pressure of their first samples, the pose of row 100.
+    imu = msgs["/imu/data"][37][1]
+    np.testing.assert_allclose([imu.linear_acceleration.x, imu.angular_velocity.z], [a["linear_acc_x"][37], a["angular_vel_z"][37]], rtol=1e-6)
+    assert imu.orientation_covariance[0] == -1 and imu.header.frame_id == "imu_link"
+    fix = msgs["/gps/fix"][3][1]
+    i = int(np.flatnonzero(a["gps_stamp"] == np.unique(a["gps_stamp"])[3])[0])
+    assert fix.latitude == a["latitude"][i] and fix.longitude == a["longitude"][i] and fix.status.status == 0
+    p = msgs["/baro/pressure"][0][1]
+    assert p.fluid_pressure == pytest.approx(a["baro_pressure"][0])
+    odom = msgs["/ground_truth/odom"][100][1]
+    np.testing.assert_allclose([odom.pose.pose.position.x, odom.pose.pose.position.z, odom.pose.pose.orientation.w],
+                               [a["tx"][100], a["tz"][100], a["qw"][100]], rtol=1e-6)
+    speed = np.linalg.norm([odom.twist.twist.linear.x, odom.twist.twist.linear.y, odom.twist.twist.linear.z])
+    assert speed == pytest.approx(np.linalg.norm([a["vel_x"][100], a["vel_y"][100], a["vel_z"][100]]), rel=1e-5)
+    tf = msgs["/tf"][100][1].transforms[0]
+    assert tf.header.frame_id == "world" and tf.child_frame_id == "base_link"
+    static = {t.child_frame_id: t for t in msgs["/tf_static"][0][1].transforms}
+    assert set(static) == {"imu_link", "gps_link", "lidar_link", "camera_link", "camera_optical_frame"}
+    # Frames: the image bytes are the PNG's pixels; depth is 16UC1; CameraInfo carries K.
+    framed = np.flatnonzero([x is not None for x in a["image_name"]])
+    assert counts["/camera/image_raw"] == counts["/camera/camera_info"] == counts["/camera/depth/image_raw"] == len(framed)
+    img = msgs["/camera/image_raw"][1][1]
+    assert (img.encoding, img.height, img.width) == ("rgb8", 240, 320)
+    np.testing.assert_array_equal(np.asarray(img.data).reshape(240, 320, 3), ds.image(a["image_name"][framed[1]]))
+    dep = msgs["/camera/depth/image_raw"][1][1]
+    assert dep.encoding == "16UC1"
+    np.testing.assert_array_equal(np.frombuffer(bytes(dep.data), "<u2").reshape(240, 320), ds.image(a["depth_name"][framed[1]]))
+    info = msgs["/camera/camera_info"][0][1]
+    assert list(info.k) == ds.manifest["sensors"]["camera"]["camera_info"]["K"] and info.distortion_model == "plumb_bob"
+
+
+def test_bag_reads_with_the_mcap_reader_and_sqlite3_storage_works(ds, tmp_path):
+    from mcap.reader import make_reader
+
+    fid = ds.flight_ids[0]
+    counts = rosbag.write_flight_bag(ds, fid, tmp_path / "m")
+    files = list((tmp_path / "m").glob("*.mcap"))
+    assert len(files) == 1 and (tmp_path / "m" / "metadata.yaml").exists()
+    seen = {}
+    with open(files[0], "rb") as f:
+        for _schema, channel, _message in make_reader(f).iter_messages():
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    assert seen == counts
+    counts3 = rosbag.write_flight_bag(ds, fid, tmp_path / "s", storage="sqlite3")
+    assert list((tmp_path / "s").glob("*.db3")) and {k: len(v) for k, v in _read_bag(tmp_path / "s").items()} == counts3 == counts
+    with pytest.raises(DatasetError, match="unknown rosbag storage"):
+        rosbag.write_flight_bag(ds, fid, tmp_path / "x", storage="bag1")
+
+
+def test_kml_tracks_parse_and_carry_the_coordinates(ds, tmp_path):
+    paths = kml.export_kml(ds, tmp_path)
+    ns = {"k": kml.KML_NS}
+    root = ET.parse(paths[0]).getroot()
+    assert root.tag == f"{{{kml.KML_NS}}}kml"
+    placemarks = root.findall("k:Document/k:Placemark", ns)
+    assert [p.find("k:name", ns).text for p in placemarks] == ["true path", "GPS track"]
+    a = ds.flight_arrays(ds.flight_ids[0])
+    for pm, (lon, lat, alt) in zip(placemarks, [("gt_longitude", "gt_latitude", "gt_amsl"), ("longitude", "latitude", "gps_altitude")]):
+        assert pm.find("k:LineString/k:altitudeMode", ns).text == "absolute"
+        first = [float(v) for v in pm.find("k:LineString/k:coordinates", ns).text.split()[0].split(",")]
+        np.testing.assert_allclose(first, [a[lon][0], a[lat][0], a[alt][0]], atol=[1e-8, 1e-8, 0.01])
+    n_true = len(placemarks[0].find("k:LineString/k:coordinates", ns).text.split())
+    assert n_true == len(range(0, len(a["timestamp"]), 200))  # one vertex a second
+
+
+def test_frame_dataset_items(ds):
+    fd = FrameDataset(ds.root, window_s=0.5, depth=True)
+    assert len(fd) == ds.manifest["summary"]["frames"]
+    item = fd[5]
+    a = ds.flight_arrays(item["flight_id"])
+    r = int(round(item["timestamp"] * ds.row_rate_hz))
+    assert a["image_name"][r] == item["image_name"] and item["image"].shape == (240, 320, 3)
+    np.testing.assert_allclose(item["position_m"], [a["tx"][r], a["ty"][r], a["tz"][r]])
+    assert item["imu"].shape == (101, 6) and item["window_t"][50] == 0.0
+    np.testing.assert_allclose(item["imu"][50], [a[c][r] for c in IMU], rtol=1e-6)
+    first = fd[0]  # the frame at t = 0: the window's first half lies before the flight
+    assert first["timestamp"] == 0.0 and not first["window_valid"][:50].any() and np.isnan(first["imu"][:50]).all()
+    assert np.nanmedian(item["depth_m"]) == pytest.approx(a["tz"][r] - a["terrain_elevation"][r], abs=5.0)
+
+
+def test_sequence_batches_cut_whole_flights(ds):
+    batches = list(sequence_batches(ds.root, IMU, seq_len=100, batch_size=4, seed=1))
+    x, fids, starts = batches[0]
+    assert x.shape == (4, 100, 6) and x.dtype == np.float32
+    a = ds.flight_arrays(int(fids[2]))
+    np.testing.assert_array_equal(x[2], np.stack([a[c][starts[2]:starts[2] + 100] for c in IMU], -1).astype(np.float32))
+    n_windows = sum(len(range(0, 601 - 100 + 1, 100)) for _ in ds.flight_ids)
+    assert len(batches) == n_windows // 4
+
+
+def test_export_command_and_its_errors(ds, tmp_path, capsys):
+    assert cli.main([str(ds.root), "format=kml", f"out={tmp_path / 'k'}", "flights=[0,2]"]) == 0
+    assert sorted(p.name for p in (tmp_path / "k").iterdir()) == ["flight_000000.kml", "flight_000002.kml"]
+    assert cli.main([str(ds.root), "format=xml"]) == 2
+    assert "format must be one of csv, rosbag, kml" in capsys.readouterr().err
+    assert cli.main([str(ds.root), "format=csv", "flights=[99]"]) == 2
+    assert cli.main([str(tmp_path), "format=csv"]) == 2
+    assert "no manifest.json" in capsys.readouterr().err
+    half = tmp_path / "half"
+    shutil.copytree(ds.root / "shards", half / "shards")
+    m = json.loads((ds.root / "manifest.json").read_text())
+    m["complete"] = False
+    (half / "manifest.json").write_text(json.dumps(m))
+    assert cli.main([str(half), "format=csv"]) == 2
+    assert "incomplete" in capsys.readouterr().err
