@@ -285,9 +285,10 @@ def generate(cfg: DictConfig) -> Path:
     s = Settings.from_cfg(cfg)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True)
     fp_input = cfg_dict
-    if s.mission is not None and Path(s.mission.file).expanduser().is_file():
-        # the plan's content, not just its path, makes the dataset: an edited plan is a new dataset
-        fp_input = {**cfg_dict, "mission_sha256": sha256_of(Path(s.mission.file).expanduser())}
+    if s.mission is not None:
+        # the plans' content, not just their paths, makes the dataset: an edited plan is a new dataset
+        files = [Path(f).expanduser() for f in ((s.mission.file,) if isinstance(s.mission.file, str) else s.mission.file)]
+        fp_input = {**cfg_dict, "mission_sha256": [sha256_of(f) if f.is_file() else None for f in files]}
     fp = mf.fingerprint(fp_input)
     try:
         done, replace = inspect_output(s.out_dir, fp, s.overwrite)

@@ -122,7 +122,8 @@ def test_kml_tracks_parse_and_carry_the_coordinates(ds, tmp_path):
     for pm, (lon, lat, alt) in zip(placemarks, [("gt_longitude", "gt_latitude", "gt_amsl"), ("longitude", "latitude", "gps_altitude")]):
         assert pm.find("k:LineString/k:altitudeMode", ns).text == "absolute"
         first = [float(v) for v in pm.find("k:LineString/k:coordinates", ns).text.split()[0].split(",")]
-        np.testing.assert_allclose(first, [a[lon][0], a[lat][0], a[alt][0]], atol=[1e-8, 1e-8, 0.01])
+        np.testing.assert_allclose(first[:2], [a[lon][0], a[lat][0]], atol=1e-8)
+        assert abs(first[2] - a[alt][0]) < 0.01
     n_true = len(placemarks[0].find("k:LineString/k:coordinates", ns).text.split())
     assert n_true == len(range(0, len(a["timestamp"]), 200))  # one vertex a second
 

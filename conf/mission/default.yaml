@@ -1,6 +1,7 @@
 # User-defined missions, flown with trajectory=mission:
 #   python scripts/generate.py trajectory=mission mission.file=path/to/plan.plan mission.relocate=true
-file: null                 # QGroundControl .plan, KML (LineString / gx:Track) or CSV (lat, lon, alt[, speed, alt_ref])
+file: null                 # QGroundControl .plan, KML (LineString / gx:Track) or CSV (lat, lon, alt[, speed, alt_ref]);
+                           # or a list of them: flight i flies file[i mod n] (many missions in one batch)
 num_flights: 1             # flights of the mission in the dataset (randomised below when > 1)
 relocate: false            # true: fly the mission's shape over this region (home at relocate_to_m / the centre)
 relocate_to_m: null        # [x, y] world metres for the home when relocating; null: the region centre

@@ -30,7 +30,7 @@ from rfodg_jax.waypoint_path import stack_paths
 
 @dataclasses.dataclass(frozen=True)
 class MissionConfig:
-    file: str
+    file: str | tuple  # one file, or several: flight i flies file[i % len(file)]
     relocate: bool = False
     relocate_to_m: tuple | None = None
     offset_m: float = 0.0
@@ -79,7 +79,9 @@ class MissionConfig:
             if len(to) != 2:
                 raise ConfigError("mission.relocate_to_m must be [x, y] in the world frame, m")
         spd = c.get("speed_mps")
-        return cls(file=str(c.file), relocate=bool(c.get("relocate", False)), relocate_to_m=to,
+        f = c.file
+        files = tuple(str(x) for x in f) if not isinstance(f, str) else str(f)
+        return cls(file=files, relocate=bool(c.get("relocate", False)), relocate_to_m=to,
                    offset_m=pos("offset_m", True), rotate_deg=rng("rotate_deg"), speed_scale=scale,
                    altitude_offset_m=rng("altitude_offset_m"), speed_mps=None if spd is None else pos("speed_mps"),
                    loiter_unlimited_s=pos("loiter_unlimited_s", True), land_agl_m=pos("land_agl_m"),
@@ -100,7 +102,24 @@ def _local_en(lat0, lon0, lat, lon):
 
 
 def plan_flights(mc: MissionConfig, region, seed: int, flight_ids):
-    """Returns (WaypointPath batch as NumPy, info {mean_agl_m, min_agl_m}, durations (n,), records, mission block)."""
+    """Returns (WaypointPath batch as NumPy, info {mean_agl_m, min_agl_m}, durations (n,), records,
+    mission block). With several files, flight i flies file i mod n (many missions in one batch)."""
+    files = (mc.file,) if isinstance(mc.file, str) else tuple(mc.file)
+    ids = np.asarray(flight_ids, np.int64)
+    parts = [_plan_file(dataclasses.replace(mc, file=f), region, seed, ids[k::len(files)]) for k, f in enumerate(files)]
+    order = np.argsort(np.concatenate([np.arange(len(ids))[k::len(files)] for k in range(len(files))]), kind="stable")
+    paths = [p for part in parts for p in part[0]]
+    recs = [r for part in parts for r in part[2]]
+    paths, recs = [paths[i] for i in order], [recs[i] for i in order]
+    info = {k: np.concatenate([part[1][k] for part in parts])[order] for k in ("mean_agl_m", "min_agl_m")}
+    blocks = [part[3] for part in parts]
+    block = blocks[0] if len(blocks) == 1 else {"files": blocks, "warnings": [w for b in blocks for w in b["warnings"]]}
+    if len(blocks) > 1:
+        block["file"] = [b["file"] for b in blocks]
+    return stack_paths(paths), info, np.asarray([p["duration_s"] for p in paths]), recs, block
+
+
+def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
     m = read_mission(mc.file, mc.loiter_unlimited_s)
     hf = region.heightfield()
     frame = region.frame
@@ -204,8 +223,7 @@ def plan_flights(mc: MissionConfig, region, seed: int, flight_ids):
             "reference": "piecewise polynomial (quintic position, cubic yaw) through the waypoints; see README: Missions",
             "seed": {"seed": int(seed), "flight_id": int(fid), "key": "jax.random.fold_in(PRNGKey(seed), flight_id)"},
         })
-    trajs = stack_paths(paths)
     info = {"mean_agl_m": np.asarray(mean_agl), "min_agl_m": np.asarray(min_agl)}
     block = {"file": m.source, "relocated": mc.relocate, "home_world_m": [hx, hy], "warnings": m.warnings,
              "plan_home_wgs84": [home_lon, home_lat, m.home_amsl_m], "config": dataclasses.asdict(mc)}
-    return trajs, info, np.asarray([p["duration_s"] for p in paths]), recs, block
+    return paths, info, recs, block

@@ -1,0 +1,182 @@
+"""Missions in: every QGroundControl plan in ../shared/data/missions flies with the documented
+interpretation or fails with the documented error; altitude references resolve against the DEM;
+references are smooth and feasible; a CSV mission flies through the whole job."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import MISSIONS, SHARED_DATA, TINY, cfg, hills, write_tif
+from rasterio.transform import from_origin
+
+from rfodg_jax import terrain
+from rfodg_jax.errors import ConfigError
+from rfodg_jax.heightfield import height_at
+from rfodg_jax.missions import path as mpath
+from rfodg_jax.missions.flights import MissionConfig, plan_flights
+from rfodg_jax.missions.read import AMSL, RELATIVE, TERRAIN, MissionError, read_mission
+from rfodg_jax.pipeline import generate
+
+
+MISSION_TINY = [o for o in TINY if not o.startswith("trajectory.num_flights")]
+
+
+@pytest.fixture(scope="module")
+def region(default_region):
+    return terrain.load_region(*default_region)
+
+
+def plan(name):
+    p = MISSIONS / name
+    if not p.exists():
+        pytest.skip(f"shared mission {p} not found (set RFODG_SHARED_DATA to the shared data folder)")
+    return p
+
+
+@pytest.mark.parametrize("name, n_waypoints, warning", [
+    ("mavsdk_qgroundcontrol_sample.plan", 6, "MAV_CMD 2000 (IMAGE_START_CAPTURE) is not flown"),
+    ("mavsdk_qgroundcontrol_sample_with_survey.plan", 8, "MAV_CMD 530 (SET_CAMERA_MODE) is not flown"),
+    ("px4_vtol_mission.plan", 10, "VTOL takeoff (MAV_CMD 84) flown as a multirotor one"),
+])
+def test_flyable_plans_fly_relocated_and_are_refused_in_place(region, name, n_waypoints, warning):
+    with pytest.raises(MissionError, match=r"leaves the loaded DEM .* mission spans lon .* the DEM covers lon .*mission.relocate=true"):
+        plan_flights(MissionConfig(file=str(plan(name))), region, 0, [0])
+    trajs, info, dur, recs, block = plan_flights(MissionConfig(file=str(plan(name)), relocate=True), region, 0, [0, 1])
+    assert any(warning in w for w in block["warnings"])
+    assert len(recs[0]["waypoints_world"]) >= n_waypoints and dur[0] > 10
+    assert recs[0]["peak_speed_mps"] <= 12.0 + 1e-6 and recs[0]["peak_accel_mps2"] <= 4.0 * 1.03
+    # Relocated: the home (the takeoff, or the first waypoint) sits at the region centre.
+    x0, y0, x1, y1 = region.heightfield().bounds_m()
+    assert block["home_world_m"] == [pytest.approx((x0 + x1) / 2), pytest.approx((y0 + y1) / 2)]
+
+
+@pytest.mark.parametrize("name, error", [
+    ("mavsdk_qgroundcontrol_sample_with_structured_scan.plan", "complex item 'StructureScan' carries no generated Items"),
+    ("mavsdk_qgroundcontrol_sample_with_survey_missing_items.plan", "complex item 'survey' carries no generated Items"),
+    ("mavsdk_qgroundcontrol_sample_with_digicam_control.plan", "0 flyable waypoint"),
+])
+def test_unflyable_plans_fail_with_the_documented_error(region, name, error):
+    with pytest.raises(MissionError, match=error):
+        plan_flights(MissionConfig(file=str(plan(name)), relocate=True), region, 0, [0])
+
+
+def test_altitude_references_resolve_against_the_dem(tmp_path):
+    """QGC's TerrainTest plan mixes relative (3), AMSL (0 / AltitudeMode 2) and above-terrain
+    (AltitudeMode 3) waypoints, with nulls; over a DEM that covers it each waypoint gets the AMSL
+    its reference implies."""
+    p = plan("qgc_TerrainTest-PX4-MultiRotor.plan")
+    res = 0.0005
+    z = hills(160, 260, base=60.0, amp=80.0, seed=2)
+    dem = write_tif(tmp_path / "seattle.tif", z, transform=from_origin(-122.15, 47.67, res, res))
+    region = terrain.load_region(dem)
+    m = read_mission(p)
+    refs = [w.alt_ref for w in m.waypoints]
+    assert refs == [RELATIVE, RELATIVE, AMSL, TERRAIN, RELATIVE, TERRAIN, RELATIVE, RELATIVE, RELATIVE]
+    assert [w.kind for w in m.waypoints][-1] == "land" and m.waypoints[4].hold_s == 30.0
+    assert any("MAV_CMD 195 (DO_SET_ROI_LOCATION)" in w for w in m.warnings)
+    trajs, info, dur, recs, block = plan_flights(MissionConfig(file=str(p), margin_m=0.0), region, 0, [0])
+    P = np.asarray(recs[0]["waypoints_world"])
+    hf = region.heightfield()
+    h = lambda x, y: float(height_at(hf, np.float32(x), np.float32(y)))  # noqa: E731
+    x_home, y_home = region.frame.from_wgs84(m.home_lon_deg, m.home_lat_deg)
+    home_ground = h(float(x_home), float(y_home))
+    expect = []
+    for w, (x, y, _) in zip(m.waypoints[:-1], P):
+        expect.append(home_ground + w.alt_m if w.alt_ref == RELATIVE else w.alt_m if w.alt_ref == AMSL else h(x, y) + w.alt_m)
+    np.testing.assert_allclose(P[:len(expect), 2], expect, atol=1e-3)
+    # The land: at the current height over the landing point, then land_agl_m above its ground.
+    assert P[-1][2] == pytest.approx(h(P[-1][0], P[-1][1]) + 3.0, abs=1e-3) and P[-2][2] == pytest.approx(P[-3][2])
+    # Speeds: the plan's hoverSpeed (5 m/s) until its change-speed item sets 10 m/s.
+    assert recs[0]["speeds_mps"][1] == 5.0 and recs[0]["speeds_mps"][2] == 10.0
+
+
+def test_reference_passes_through_waypoints_within_limits():
+    P = np.array([[0, 0, 100], [200, 0, 110], [200, 150, 110], [0, 150, 100], [0, 0, 100.0]])
+    holds = np.array([0, 0, 10.0, 0, 0])
+    speeds = np.array([0, 8.0, 8.0, 8.0, 8.0])
+    p = mpath.build_path(P, holds, speeds, max_speed_mps=12.0, max_accel_mps2=3.0, stop_s=2.0)
+    t = np.linspace(0, p["duration_s"], 20001)
+    q = mpath.evaluate(p["breaks_s"], p["coef_m"], t)
+    for wp in P:
+        assert np.linalg.norm(q - wp, axis=1).min() < 0.05
+    v = np.linalg.norm(mpath.evaluate(p["breaks_s"], p["coef_m"], t, 1), axis=1)
+    a = np.linalg.norm(mpath.evaluate(p["breaks_s"], p["coef_m"], t, 2), axis=1)
+    assert v.max() <= 8.0 * 1.15 + 1e-6 and a.max() <= 3.0 * 1.03
+    assert v[0] < 1e-6 and v[-1] < 1e-6
+    at_hold = np.flatnonzero(np.linalg.norm(q - P[2], axis=1) < 1e-6)
+    assert (at_hold.max() - at_hold.min()) * (t[1] - t[0]) >= 10.0 - 0.01  # the 10 s hold
+    assert p["duration_s"] >= sum(np.linalg.norm(np.diff(P, axis=0), axis=1)) / 8.0 + 10.0
+    from scipy.interpolate import PPoly
+
+    yaw = PPoly(np.moveaxis(p["yaw_coef"], 0, 1), p["yaw_breaks_s"])
+    rate = np.abs(yaw.derivative()(t))
+    assert rate.max() < 1.5  # rad/s: the nose turns smoothly, also at the hold's corner
+    assert abs(float(yaw(t[len(t) // 16]))) < 0.5  # flying east first: yaw ≈ 0 (the spline leans into the corner)
+
+
+def test_kml_and_csv_waypoint_lists(tmp_path):
+    track = SHARED_DATA / "tracks" / "gpsbabel_skydrop_paraglider_linestring.kml"
+    if track.exists():
+        m = read_mission(track)
+        assert len(m.waypoints) > 100 and m.waypoints[0].alt_ref in (AMSL, TERRAIN)
+        assert 8.4 < m.waypoints[0].lon_deg < 8.6 and 48.2 < m.waypoints[0].lat_deg < 48.3
+    p = tmp_path / "wps.csv"
+    p.write_text("lat,lon,alt,speed,alt_ref\n21.30,40.20,50,4,terrain\n21.301,40.201,60,,terrain\n")
+    m = read_mission(p)
+    assert [(w.alt_ref, w.speed_mps) for w in m.waypoints] == [(TERRAIN, 4.0), (TERRAIN, None)]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y\n1,2\n")
+    with pytest.raises(MissionError, match="needs lat, lon and alt columns"):
+        read_mission(bad)
+    (tmp_path / "m.txt").write_text("1,2,3\n")
+    with pytest.raises(MissionError, match="unknown mission format '.txt'"):
+        read_mission(tmp_path / "m.txt")
+
+
+def test_a_csv_mission_flies_through_the_job(tmp_path, region):
+    """Waypoints over the default region, terrain-relative, two randomised flights: the job writes a
+    dataset whose rows follow the mission's reference, with frames."""
+    x0, y0, x1, y1 = region.heightfield().bounds_m()
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    xs, ys = cx + np.array([0.0, 120.0, 120.0, 0.0]), cy + np.array([0.0, 0.0, 90.0, 90.0])
+    lon, lat = region.frame.to_wgs84(xs, ys)
+    p = tmp_path / "square.csv"
+    p.write_text("lat,lon,alt,alt_ref\n" + "".join(f"{a:.9f},{b:.9f},60,terrain\n" for a, b in zip(lat, lon)))
+    out = tmp_path / "ds"
+    generate(cfg(*MISSION_TINY, "trajectory=mission", f"mission.file={p}", "mission.num_flights=2", "mission.offset_m=50",
+                 "mission.speed_mps=6", "trajectory.duration_s=20", f"output.dir={out}"))
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["complete"] and m["mission"]["file"] == str(p) and len(m["flights"]) == 2
+    f0, f1 = m["flights"]
+    assert f0["type"] == "mission" and f0["duration"] == 20.0 and not f0["crashed"]
+    assert f0["offset_m"] != f1["offset_m"]  # randomised per flight
+    assert f0["tracking_rms_m"] < 0.1 and f0["tracking_max_m"] < 0.5
+    assert m["summary"]["frames"] == 2 * 21
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(out / m["shards"][0]["path"], filters=[("flight_id", "=", 0)])
+    agl = t.column("tz").to_numpy() - t.column("terrain_elevation").to_numpy()
+    assert abs(agl[0] - 60.0) < 0.5  # the flight starts at the first waypoint, 60 m above the terrain
+    wp0 = np.array(f0["waypoints_world"][0])
+    assert math.hypot(t.column("tx").to_numpy()[0] - wp0[0], t.column("ty").to_numpy()[0] - wp0[1]) < 0.01
+
+
+@pytest.mark.parametrize("override, text", [
+    ([], "trajectory=mission needs mission.file"),
+    (["mission.file=/no/such.plan"], "mission file not found: /no/such.plan"),
+    (["mission.file=x.plan", "mission.speed_scale=[0,1]"], "mission.speed_scale must be > 0"),
+])
+def test_bad_mission_config_is_a_clear_error_with_no_output(tmp_path, override, text, default_region):
+    out = tmp_path / "never"
+    with pytest.raises((ConfigError, MissionError), match=text.replace("[", r"\[")):
+        generate(cfg(*MISSION_TINY, "trajectory=mission", *override, f"output.dir={out}"))
+    assert not out.exists()
+
+
+def test_several_missions_in_one_batch(region):
+    a, b = plan("mavsdk_qgroundcontrol_sample.plan"), plan("px4_vtol_mission.plan")
+    trajs, info, dur, recs, block = plan_flights(MissionConfig(file=(str(a), str(b)), relocate=True), region, 0, [0, 1, 2, 3])
+    assert [r["mission_file"] for r in recs] == [str(a), str(b), str(a), str(b)]
+    assert trajs.breaks_s.shape[0] == 4 and block["file"] == [str(a), str(b)]
+    assert dur[0] == pytest.approx(dur[2], rel=0.5) and dur[1] != dur[0]
