@@ -4,6 +4,7 @@
   true pose and position, and a fixed window of IMU / barometer / LiDAR rows around it, as NumPy.
   PyTorch's ``DataLoader(FrameDataset(path), batch_size=32, num_workers=4)`` batches it as is
   (fixed shapes; windows are NaN-padded at the ends of a flight, with a ``window_valid`` mask).
+  :func:`collate` stacks items the same way without torch.
 * :func:`sequence_batches` — (batch, time, channels) float32 windows of chosen columns for
   sequence models (inertial odometry, filters), NumPy or JAX.
 """
@@ -94,6 +95,17 @@ class FrameDataset:
             d[d == 0] = np.nan
             item["depth_m"] = d
         return self.transform(item) if self.transform else item
+
+
+def collate(items: list) -> dict:
+    """Stack a list of :class:`FrameDataset` items into a batch, as PyTorch's default collate does
+    (arrays and numbers stacked along a new first axis, strings kept as lists) — for JAX / NumPy
+    pipelines that do not use torch."""
+    out = {}
+    for k in items[0]:
+        vals = [it[k] for it in items]
+        out[k] = vals if isinstance(vals[0], str) else np.stack([np.asarray(v) for v in vals])
+    return out
 
 
 def sequence_batches(root, columns=IMU, seq_len: int = 200, batch_size: int = 32, stride: int | None = None,

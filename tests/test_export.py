@@ -12,7 +12,7 @@ import pytest
 from rfodg_jax.columns import PAPER_COLUMNS
 from rfodg_jax.dataset import Dataset, DatasetError
 from rfodg_jax.export import cli, csv, kml, rosbag
-from rfodg_jax.loaders import IMU, FrameDataset, sequence_batches
+from rfodg_jax.loaders import IMU, FrameDataset, collate, sequence_batches
 
 
 @pytest.fixture(scope="module")
@@ -141,6 +141,14 @@ def test_frame_dataset_items(ds):
     first = fd[0]  # the frame at t = 0: the window's first half lies before the flight
     assert first["timestamp"] == 0.0 and not first["window_valid"][:50].any() and np.isnan(first["imu"][:50]).all()
     assert np.nanmedian(item["depth_m"]) == pytest.approx(a["tz"][r] - a["terrain_elevation"][r], abs=5.0)
+    # A DataLoader-style batch collates: fixed shapes, stacked along a new first axis.
+    batch = collate([fd[i] for i in (0, 5, 9, 11)])
+    assert batch["image"].shape == (4, 240, 320, 3) and batch["imu"].shape == (4, 101, 6)
+    assert batch["position_m"].shape == (4, 3) and batch["flight_id"].shape == (4,) and len(batch["image_name"]) == 4
+    for k, i in enumerate((0, 5, 9, 11)):  # each image with its own pose
+        it = fd[i]
+        np.testing.assert_array_equal(batch["image"][k], ds.image(it["image_name"]))
+        np.testing.assert_array_equal(batch["quat_wxyz"][k], it["quat_wxyz"])
 
 
 def test_sequence_batches_cut_whole_flights(ds):

@@ -153,7 +153,6 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         RoI = T["sensor_msgs/msg/RegionOfInterest"]
         ci = cam["camera_info"]
         frame = "camera_optical_frame"
-        depth = m.get("render", {}).get("depth", {})
         for i in np.flatnonzero([n is not None for n in a["image_name"]]):
             rgb = ds.image(a["image_name"][i])
             h, wd = rgb.shape[:2]

@@ -23,7 +23,7 @@ from pyproj import Transformer
 from rfodg_jax.errors import ConfigError
 from rfodg_jax.heightfield import height_at
 from rfodg_jax.missions import path as mpath
-from rfodg_jax.missions.read import AMSL, RELATIVE, TERRAIN, MissionError, read_mission
+from rfodg_jax.missions.read import AMSL, RELATIVE, MissionError, read_mission
 from rfodg_jax.placement import flight_key
 from rfodg_jax.waypoint_path import stack_paths
 
