@@ -9,6 +9,7 @@ defaults:
   - sensors: default
   - render: default
   - mission: default
+  - environment: calm
   - output: default
   - override hydra/job_logging: stdout
   - _self_

@@ -17,6 +17,7 @@ EXTRA_COLUMNS = [
     "gt_angular_vel_x", "gt_angular_vel_y", "gt_angular_vel_z",
     "gt_linear_acc_x", "gt_linear_acc_y", "gt_linear_acc_z", "crashed",
     "gps_altitude", "baro_pressure", "imu_stamp", "gps_stamp", "baro_stamp", "lidar_stamp", "depth_name",
+    "wind_x", "wind_y", "wind_z",
 ]
 
 _F64 = {"timestamp", "latitude", "longitude", "gt_latitude", "gt_longitude", "imu_stamp", "gps_stamp", "baro_stamp",
@@ -49,6 +50,8 @@ DESCRIPTIONS = {
     "imu_stamp": "time of the IMU sample this row holds, s", "gps_stamp": "time of the GPS sample this row holds, s",
     "baro_stamp": "time of the barometer sample this row holds, s",
     "lidar_stamp": "time of the LiDAR sample this row holds, s",
+    "wind_x": "true wind at the vehicle, world frame (east), m/s (0 in still air)",
+    "wind_y": "true wind at the vehicle, world frame (north), m/s", "wind_z": "true wind at the vehicle, up, m/s",
 }
 
 

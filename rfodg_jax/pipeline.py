@@ -27,6 +27,8 @@ from rfodg_jax import manifest as mf
 from rfodg_jax import default_region, placement, quadrotor, rollout, terrain
 from rfodg_jax.errors import ConfigError, OutputError
 from rfodg_jax.missions.flights import MissionConfig, plan_flights
+from rfodg_jax.wind import WindConfig
+from rfodg_jax import wind as wind_mod
 from rfodg_jax.overview import draw_overview
 from rfodg_jax.sensors import suite
 from rfodg_jax.sensors.camera import frame_rows, image_names
@@ -54,6 +56,7 @@ _ROW_FIELDS = [
     ("lidar_meas", ("lidar_range",), np.float32),
     ("gps_meas", ("gps_x", "gps_y", "gps_altitude"), np.float32),
     # internal: become other columns on the host
+    ("wind_mps", ("wind_x", "wind_y", "wind_z"), np.float32),
     ("ref_pos_m", ("ref_x", "ref_y", "ref_z"), np.float32),  # → tracking error in the manifest
     *((f"{n}_k", (f"{n}_k",), np.int32) for n in ("imu", "gps", "baro", "lidar")),  # → *_stamp
 ]
@@ -102,6 +105,7 @@ class Settings:
     sensors: suite.SuiteConfig
     render: raymarch.RenderConfig
     vmap_frames: int | None
+    wind: WindConfig
 
     @property
     def rendering(self) -> bool:
@@ -180,6 +184,7 @@ class Settings:
             progress=bool(out.get("progress", True)), compression=str(out.compression),
             sensors=suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate),
             render=raymarch.RenderConfig.from_cfg(rc), vmap_frames=vmap_frames,
+            wind=WindConfig.from_cfg((cfg.get("environment") or {}).get("wind")),
         )
 
 
@@ -353,6 +358,7 @@ def generate(cfg: DictConfig) -> Path:
             "ortho_is_shaded_relief": region.source_ortho is None, "ortho_coverage": region.ortho_coverage,
             "nodata_filled": region.nodata_filled,
         },
+        "environment": {"wind": s.wind.manifest()},
         "physics": {
             "engine": "mujoco-mjx", "rate_hz": s.physics_rate_hz, "integrator": "Euler",
             "terrain_contact": s.terrain_contact,
@@ -380,6 +386,10 @@ def generate(cfg: DictConfig) -> Path:
     if s.render.appearance.any:
         for f, rec in zip(manifest["flights"], looks_rec):
             f["appearance"] = rec
+    if s.wind.enabled:  # each flight's drawn wind (the same draw init_flight makes)
+        winds = jax.tree_util.tree_map(np.asarray, rollout.draw_winds(s.wind, flight_keys))
+        for j, f in enumerate(manifest["flights"]):
+            f["wind"] = wind_mod.record(jax.tree_util.tree_map(lambda x: x[j], winds), float(durations[j]))
     render_stage = writer = None
     if s.rendering:
         planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in n_rows))
@@ -420,11 +430,11 @@ def generate(cfg: DictConfig) -> Path:
             T = int(n_rows[b0:b1].max())
             spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
             try:
-                states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys)
+                states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys, wind_cfg=s.wind)
                 for r0 in range(0, T, s.chunk_rows):
                     states, rows = rollout.simulate_chunk(
                         model, hf, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
-                        terrain_contact=s.terrain_contact, sensors_cfg=s.sensors,
+                        terrain_contact=s.terrain_contact, sensors_cfg=s.sensors, wind_cfg=s.wind,
                         collision_radius_m=vp.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
                     n_valid = min(s.chunk_rows, T - r0)
                     spool.put(r0, rows_to_columns(rows), n_valid)

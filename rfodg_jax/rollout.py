@@ -23,7 +23,9 @@ from rfodg_jax.controller import ControllerParams, control, desired_attitude, fe
 from rfodg_jax.heightfield import Heightfield, height_at
 from rfodg_jax.pytree import pytree_dataclass
 from rfodg_jax.sensors import suite
+from rfodg_jax import wind as wind_mod
 from rfodg_jax.trajectories import reference
+from rfodg_jax.wind import WindConfig
 
 
 @pytree_dataclass
@@ -32,9 +34,11 @@ class FlightState:
     crashed: jnp.ndarray  # bool
     crash_time_s: jnp.ndarray  # float32, NaN until the first touch
     sensors: suite.SuiteState
+    wind: wind_mod.WindState | None = None  # None: still air
 
 
-def init_flight(model: mjx.Model, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj, flight_key) -> FlightState:
+def init_flight(model: mjx.Model, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj, flight_key,
+                wind_cfg: WindConfig = WindConfig()) -> FlightState:
     """A flight on its reference at t = 0: position, velocity, attitude and body rates of the
     reference, motors already at their feed-forward thrusts (no start-up transient)."""
     ref = reference(traj, jnp.float32(0.0))
@@ -45,7 +49,17 @@ def init_flight(model: mjx.Model, cp: ControllerParams, sensors_cfg: suite.Suite
     u0 = control(cp, ref, ref.p_m, rot_to_quat(Rd), ref.v_mps, Wd)
     act = u0[: model.na] if model.na else d.act
     d = d.replace(qpos=qpos, qvel=qvel, ctrl=u0, act=act)
-    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32), suite.init(sensors_cfg, flight_key))
+    wind = wind_mod.draw(wind_cfg, jax.random.fold_in(flight_key, WIND_DOMAIN)) if wind_cfg.enabled else None
+    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32), suite.init(sensors_cfg, flight_key), wind)
+
+
+WIND_DOMAIN = 0x57D
+
+
+@functools.partial(jax.jit, static_argnames=("wind_cfg",))
+def draw_winds(wind_cfg: WindConfig, flight_keys) -> wind_mod.WindParams:
+    """The wind parameters init_flight draws for each flight (batched)."""
+    return jax.vmap(lambda k: wind_mod.draw(wind_cfg, jax.random.fold_in(k, WIND_DOMAIN)).params)(flight_keys)
 
 
 def euler_zyx(R):
@@ -57,7 +71,8 @@ def euler_zyx(R):
 
 
 def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj,
-                state: FlightState, step_index, terrain_contact: bool, collision_radius_m, touch_tolerance_m):
+                state: FlightState, step_index, terrain_contact: bool, collision_radius_m, touch_tolerance_m,
+                wind_cfg: WindConfig = WindConfig()):
     """Advance one flight by one physics step from t = step_index · dt.
 
     Returns (state at t + dt, the row of quantities at t: truth at t and every sensor's latest
@@ -68,6 +83,12 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite
     ref = reference(traj, t)
     u = control(cp, ref, d.qpos[0:3], d.qpos[3:7], d.qvel[0:3], d.qvel[3:6])
     u = jnp.where(state.crashed, 0.0, u)
+    wind_state, wind_w = state.wind, jnp.zeros(3, jnp.float32)
+    if wind_cfg.enabled:  # the air-relative velocity's drag, as an applied force at the CoM (world frame)
+        wind_state, wind_w = wind_mod.step(wind_cfg, state.wind, step_index, dt, t, d.qpos[0:3], d.qvel[0:3],
+                                           height_at(hf, d.qpos[0], d.qpos[1]))
+        force = jnp.where(state.crashed, 0.0, wind_mod.drag_force_w(wind_cfg, d.qvel[0:3], wind_w))
+        d = d.replace(xfrc_applied=d.xfrc_applied.at[1, 0:3].set(force))
     new = mjx.step(model, d.replace(ctrl=u))
     qacc = new.qacc  # accelerations at t, from the forward dynamics the step integrated
     if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
@@ -80,7 +101,8 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite
     if not terrain_contact:
         new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
     crash_time = jnp.where(newly, t + dt, state.crash_time_s)
-    sensors = suite.step(sensors_cfg, hf, state.sensors, step_index, d.qpos, d.qvel, new.qpos, new.qvel, qacc)
+    sensors = suite.step(sensors_cfg, hf, state.sensors, step_index, d.qpos, d.qvel, new.qpos, new.qvel, qacc,
+                         wind_w if wind_cfg.enabled else None)
 
     R = quat_to_rot(d.qpos[3:7])
     row = {
@@ -92,19 +114,22 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite
         "terrain_m": height_at(hf, d.qpos[0], d.qpos[1]),
         "crashed": state.crashed,
         "ref_pos_m": ref.p_m,
+        "wind_mps": wind_w,
         **suite.row(sensors_cfg, sensors, d.qpos, d.qvel, qacc),
     }
-    return FlightState(new, state.crashed | touch, crash_time, sensors), row
+    return FlightState(new, state.crashed | touch, crash_time, sensors, wind_state), row
 
 
-@functools.partial(jax.jit, static_argnames=("n_rows", "substeps", "terrain_contact", "sensors_cfg"))
+@functools.partial(jax.jit, static_argnames=("n_rows", "substeps", "terrain_contact", "sensors_cfg", "wind_cfg"))
 def simulate_chunk(model, hf, cp, trajs, states, row0, *, n_rows: int, substeps: int, terrain_contact: bool,
-                   sensors_cfg: suite.SuiteConfig, collision_radius_m, touch_tolerance_m):
+                   sensors_cfg: suite.SuiteConfig, collision_radius_m, touch_tolerance_m,
+                   wind_cfg: WindConfig = WindConfig()):
     """Simulate ``n_rows`` rows of a batch from row ``row0``.
 
     Returns (states, rows) with rows[name] shaped (n_rows, batch, ...)."""
     step = functools.partial(flight_step, model, hf, cp, sensors_cfg, terrain_contact=terrain_contact,
-                             collision_radius_m=collision_radius_m, touch_tolerance_m=touch_tolerance_m)
+                             collision_radius_m=collision_radius_m, touch_tolerance_m=touch_tolerance_m,
+                             wind_cfg=wind_cfg)
     vstep = jax.vmap(step, in_axes=(0, 0, None))
 
     def one_row(states, r):
@@ -116,4 +141,6 @@ def simulate_chunk(model, hf, cp, trajs, states, row0, *, n_rows: int, substeps:
     return jax.lax.scan(one_row, states, row0 + jnp.arange(n_rows, dtype=jnp.int32))
 
 
-init_flights = jax.jit(jax.vmap(init_flight, in_axes=(None, None, None, 0, 0)), static_argnums=(2,))
+@functools.partial(jax.jit, static_argnames=("sensors_cfg", "wind_cfg"))
+def init_flights(model, cp, sensors_cfg, trajs, flight_keys, wind_cfg: WindConfig = WindConfig()):
+    return jax.vmap(lambda tr, k: init_flight(model, cp, sensors_cfg, tr, k, wind_cfg))(trajs, flight_keys)

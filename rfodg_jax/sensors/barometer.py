@@ -50,6 +50,9 @@ class BaroConfig:
     temperature_offset_k: float  # site air temperature minus ISA
     sea_level_pressure_pa: float  # the site's actual QNH
     dropout: DropoutConfig
+    # The static port's error in the air-relative flow: Δp = C · ½ ρ |v − wind|² (0: an ideal port;
+    # small multirotors measure C of a few tenths, negative behind the port)
+    dynamic_pressure_coefficient: float = 0.0
 
     @classmethod
     def from_cfg(cls, c) -> "BaroConfig":
@@ -61,12 +64,16 @@ class BaroConfig:
         dt, p = float(c.temperature_offset_k), float(c.sea_level_pressure_pa)
         if not (-80 < dt < 80) or not (80000 < p < 110000):
             raise ConfigError(f"sensors.baro: temperature_offset_k {dt} or sea_level_pressure_pa {p} out of range")
-        return cls(float(c.rate_hz), bool(c.noise), s, d, dt, p, DropoutConfig.from_cfg(c.get("dropout"), "sensors.baro"))
+        cp = float(c.get("dynamic_pressure_coefficient", 0.0))
+        if not (math.isfinite(cp) and -2.0 <= cp <= 2.0):
+            raise ConfigError(f"sensors.baro.dynamic_pressure_coefficient must be in [-2, 2], got {cp}")
+        return cls(float(c.rate_hz), bool(c.noise), s, d, dt, p, DropoutConfig.from_cfg(c.get("dropout"), "sensors.baro"), cp)
 
     def manifest(self) -> dict:
         return {"rate_hz": self.rate_hz, "noise": self.noise, "altitude_noise_sigma_m": self.altitude_noise_sigma_m,
                 "drift_pa_per_sqrt_s": self.drift_pa_per_sqrt_s, "temperature_offset_k": self.temperature_offset_k,
                 "sea_level_pressure_pa": self.sea_level_pressure_pa,
+                "dynamic_pressure_coefficient": self.dynamic_pressure_coefficient,
                 "altitude_model": "ISA pressure altitude (p0 = 101325 Pa, T0 = 288.15 K, L = 0.0065 K/m)",
                 "dropout": dataclasses.asdict(self.dropout)}
 
@@ -88,6 +95,10 @@ def sample(cfg: BaroConfig, st: BaroState, key, truth: Truth):
     """(state', measurement (2,) = pressure Pa, pressure altitude m)."""
     h = truth.p_w[2]
     p = true_pressure_pa(cfg, h)
+    if cfg.dynamic_pressure_coefficient != 0.0 and truth.air_w is not None:
+        rel = truth.v_w - truth.air_w
+        rho = p / (287.053 * (T0_K + cfg.temperature_offset_k - LAPSE_K_PER_M * h))
+        p = p + cfg.dynamic_pressure_coefficient * 0.5 * rho * jnp.dot(rel, rel)
     if cfg.noise:
         k1, k2 = jax.random.split(key)
         drift = st.drift_pa + cfg.drift_pa_per_sqrt_s * math.sqrt(1.0 / cfg.rate_hz) * jax.random.normal(k1)

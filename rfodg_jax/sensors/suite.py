@@ -113,8 +113,10 @@ def _sample(cfg: SuiteConfig, name: str, model, key, truth: Truth, hf: Heightfie
     return mod.sample(c, model, key, truth)
 
 
-def step(cfg: SuiteConfig, hf: Heightfield, st: SuiteState, step_index, qpos0, qvel0, qpos1, qvel1, qacc) -> SuiteState:
-    """Advance all sensors over the physics step [t_i, t_{i+1}) (t_i = step_index · dt)."""
+def step(cfg: SuiteConfig, hf: Heightfield, st: SuiteState, step_index, qpos0, qvel0, qpos1, qvel1, qacc,
+         air_w=None) -> SuiteState:
+    """Advance all sensors over the physics step [t_i, t_{i+1}) (t_i = step_index · dt); ``air_w``
+    is the wind at the vehicle during the step (world, m/s), None in still air."""
     chans = {}
     for i, n in enumerate(NAMES):
         ch = st.channels[n]
@@ -126,7 +128,7 @@ def step(cfg: SuiteConfig, hf: Heightfield, st: SuiteState, step_index, qpos0, q
         has, k, alpha = clock.sample_in_step(step_index)
 
         def take(ch=ch, i=i, n=n, clock=clock, k=k, alpha=alpha):
-            truth = interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha)
+            truth = interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha, air_w)
             model, meas = _sample(cfg, n, ch.model, jax.random.fold_in(st.keys[i], k), truth, hf)
             k_drop = jax.random.fold_in(st.keys[len(NAMES) + i], k)  # only drawn from if dropouts are on
             dropped, until_k = dropout.step(cfg.get(n).dropout, ch.until_k, k, clock.rate_hz, k_drop)

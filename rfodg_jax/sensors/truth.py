@@ -18,9 +18,10 @@ class Truth:
     omega_b: jnp.ndarray  # angular velocity, body, rad/s
     acc_w: jnp.ndarray  # linear acceleration, world, m/s²
     alpha_b: jnp.ndarray  # angular acceleration, body, rad/s²
+    air_w: jnp.ndarray | None = None  # the wind at the vehicle, world, m/s (None: still air)
 
 
-def interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha) -> Truth:
+def interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha, air_w=None) -> Truth:
     """State at t_i + α·dt between two physics states. Positions, velocities and rates are
     linear in α, the attitude is the normalised linear blend of the quaternions (exact at α = 0
     and 1, error O(dt²ω²) between), and the acceleration is the step's own (Euler holds it
@@ -31,7 +32,7 @@ def interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha) -> Truth:
     q = q / jnp.linalg.norm(q)
     lerp = lambda a, b: (1 - alpha) * a + alpha * b  # noqa: E731
     return Truth(lerp(qpos0[0:3], qpos1[0:3]), quat_to_rot(q), lerp(qvel0[0:3], qvel1[0:3]),
-                 lerp(qvel0[3:6], qvel1[3:6]), qacc[0:3], qacc[3:6])
+                 lerp(qvel0[3:6], qvel1[3:6]), qacc[0:3], qacc[3:6], air_w)
 
 
 def at_state(qpos, qvel, qacc) -> Truth:

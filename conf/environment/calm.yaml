@@ -1,0 +1,3 @@
+# Still air (the default, so default figures stay comparable). environment=windy turns wind on.
+wind:
+  enabled: false
