@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rfodg_jax.config_values import read_range
 from rfodg_jax.errors import ConfigError, PlacementError
 from rfodg_jax.heightfield import Heightfield, height_at, inside
 from rfodg_jax.trajectories import KIND_IDS, Parametric, basis_from_normal, derivatives
@@ -49,19 +50,7 @@ class PlacementConfig:
     @classmethod
     def from_cfg(cls, t) -> "PlacementConfig":
         def rng(name, lo_ok, strict=True):
-            v = t.get(name, getattr(cls, name))
-            try:
-                lo, hi = (float(v[0]), float(v[1])) if not isinstance(v, (int, float)) else (float(v), float(v))
-            except (TypeError, IndexError, ValueError):
-                raise ConfigError(f"trajectory.{name} must be a number or [low, high], got {v!r}") from None
-            if not (np.isfinite(lo) and np.isfinite(hi)):
-                raise ConfigError(f"trajectory.{name} must be finite, got [{lo}, {hi}]")
-            if lo > hi:
-                raise ConfigError(f"trajectory.{name} low {lo} is above high {hi}")
-            if (lo <= lo_ok) if strict else (lo < lo_ok):
-                rel = ">" if strict else "≥"
-                raise ConfigError(f"trajectory.{name} must be {rel} {lo_ok}, got [{lo}, {hi}]")
-            return (lo, hi)
+            return read_range(t, name, getattr(cls, name), "trajectory", lo_ok, strict)
 
         types = tuple(t.get("types", cls.types))
         for k in types:

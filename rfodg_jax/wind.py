@@ -30,6 +30,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from rfodg_jax.config_values import read_number, read_range
 from rfodg_jax.errors import ConfigError
 from rfodg_jax.pytree import pytree_dataclass
 
@@ -64,24 +65,10 @@ class WindConfig:
             return cls()
 
         def rng(name, lo_ok=0.0):
-            v = c.get(name, getattr(cls, name))
-            try:
-                lo, hi = (float(v), float(v)) if isinstance(v, (int, float)) else (float(v[0]), float(v[1]))
-            except (TypeError, ValueError, IndexError):
-                raise ConfigError(f"environment.wind.{name} must be a number or [low, high], got {v!r}") from None
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo_ok <= lo <= hi):
-                raise ConfigError(f"environment.wind.{name} must satisfy {lo_ok} ≤ low ≤ high (finite), got [{lo}, {hi}]")
-            return lo, hi
+            return read_range(c, name, getattr(cls, name), "environment.wind", lo_ok, strict=False)
 
         def num(name, positive=False):
-            v = c.get(name, getattr(cls, name))
-            try:
-                x = float(v)
-            except (TypeError, ValueError):
-                raise ConfigError(f"environment.wind.{name} must be a number, got {v!r}") from None
-            if not (math.isfinite(x) and (x > 0 if positive else x >= 0)):
-                raise ConfigError(f"environment.wind.{name} must be {'>' if positive else '≥'} 0, got {v!r}")
-            return x
+            return read_number(c, name, getattr(cls, name), "environment.wind", positive)
 
         prof, turb = str(c.get("profile", "constant")), str(c.get("turbulence", "none"))
         if prof not in PROFILES:

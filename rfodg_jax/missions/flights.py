@@ -20,6 +20,7 @@ import jax
 import numpy as np
 from pyproj import Transformer
 
+from rfodg_jax.config_values import read_number, read_range
 from rfodg_jax.errors import ConfigError
 from rfodg_jax.heightfield import height_at
 from rfodg_jax.missions import path as mpath
@@ -51,24 +52,10 @@ class MissionConfig:
             raise ConfigError("trajectory=mission needs mission.file (a QGroundControl .plan, .kml or .csv)")
 
         def rng(name):
-            v = c.get(name, getattr(cls, name))
-            try:
-                lo, hi = (float(v), float(v)) if isinstance(v, (int, float)) else (float(v[0]), float(v[1]))
-            except (TypeError, ValueError, IndexError):
-                raise ConfigError(f"mission.{name} must be a number or [low, high], got {v!r}") from None
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-                raise ConfigError(f"mission.{name} must be finite with low ≤ high, got [{lo}, {hi}]")
-            return lo, hi
+            return read_range(c, name, getattr(cls, name), "mission")
 
         def pos(name, allow_zero=False):
-            v = c.get(name, getattr(cls, name))
-            try:
-                x = float(v)
-            except (TypeError, ValueError):
-                raise ConfigError(f"mission.{name} must be a number, got {v!r}") from None
-            if not (math.isfinite(x) and (x >= 0 if allow_zero else x > 0)):
-                raise ConfigError(f"mission.{name} must be {'≥' if allow_zero else '>'} 0, got {v!r}")
-            return x
+            return read_number(c, name, getattr(cls, name), "mission", positive=not allow_zero)
 
         scale = rng("speed_scale")
         if scale[0] <= 0:
