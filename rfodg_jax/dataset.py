@@ -15,6 +15,13 @@ import pyarrow.parquet as pq
 from rfodg_jax.errors import RfodgError
 
 
+def sample_rows(stamp: np.ndarray) -> np.ndarray:
+    """Rows that hold a sensor sample their predecessor did not: the zero-order hold of a
+    ``*_stamp`` column undone (rows before the first sample excluded)."""
+    s = np.nan_to_num(stamp, nan=-1.0)
+    return np.flatnonzero((s >= 0) & np.r_[True, s[1:] != s[:-1]])
+
+
 class DatasetError(RfodgError):
     """A folder that is not a complete, readable rfodg-jax dataset."""
 

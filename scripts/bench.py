@@ -36,6 +36,7 @@ from rfodg_jax import controller, default_region, placement, quadrotor, rollout,
 from rfodg_jax.heightfield import height_at
 from rfodg_jax.render import appearance, frames, raymarch, texture
 from rfodg_jax.sensors import suite
+from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -94,10 +95,7 @@ def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: b
     x, y = rng.uniform(x0 + 300, x1 - 300, n_frames), rng.uniform(y0 + 300, y1 - 300, n_frames)
     z = np.asarray(height_at(hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + rng.uniform(40, 110, n_frames)
     r, pch, yaw = rng.normal(0, 0.05, n_frames), rng.normal(0, 0.05, n_frames), rng.uniform(0, 2 * np.pi, n_frames)
-    q = np.stack([np.cos(r / 2) * np.cos(pch / 2) * np.cos(yaw / 2) + np.sin(r / 2) * np.sin(pch / 2) * np.sin(yaw / 2),
-                  np.sin(r / 2) * np.cos(pch / 2) * np.cos(yaw / 2) - np.cos(r / 2) * np.sin(pch / 2) * np.sin(yaw / 2),
-                  np.cos(r / 2) * np.sin(pch / 2) * np.cos(yaw / 2) + np.sin(r / 2) * np.cos(pch / 2) * np.sin(yaw / 2),
-                  np.cos(r / 2) * np.cos(pch / 2) * np.sin(yaw / 2) - np.sin(r / 2) * np.sin(pch / 2) * np.cos(yaw / 2)], -1)
+    q = rpy_to_quat_wxyz(r, pch, yaw)
     p = jnp.asarray(np.c_[x, y, z], jnp.float32)
     q = jnp.asarray(q, jnp.float32)
     looks = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n_frames,)), appearance.to_internal({}))

@@ -17,16 +17,12 @@ from rfodg_jax.pipeline import generate
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render import raymarch as rm
 from rfodg_jax.render.texture import make_texture
+from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
 
 CFG = rm.RenderConfig()
 
 
-def quat_rpy(roll, pitch, yaw):
-    """w x y z of R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    cr, sr, cp, sp, cy, sy = (np.cos(roll / 2), np.sin(roll / 2), np.cos(pitch / 2), np.sin(pitch / 2),
-                              np.cos(yaw / 2), np.sin(yaw / 2))
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy])
+quat_rpy = rpy_to_quat_wxyz  # w x y z of R = Rz(yaw) Ry(pitch) Rx(roll)
 
 
 def scene_of(z_south_up, dx, tex_rgb, tex_res, x0=-500.0, y0=-500.0):

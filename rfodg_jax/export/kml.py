@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rfodg_jax.dataset import Dataset
+from rfodg_jax.dataset import Dataset, sample_rows
 
 KML_NS = "http://www.opengis.net/kml/2.2"
 
@@ -33,7 +33,7 @@ def flight_kml(ds: Dataset, flight_id: int, every_s: float = 1.0) -> ET.ElementT
         ET.SubElement(ls, f"{{{KML_NS}}}color").text = colour
         ET.SubElement(ls, f"{{{KML_NS}}}width").text = "2"
     # GPS: one vertex per fix (the rows hold each fix until the next).
-    new_fix = np.r_[True, np.diff(np.nan_to_num(a["gps_stamp"], nan=-1.0)) != 0]
+    new_fix = sample_rows(a["gps_stamp"])
     tracks = [("true path", "#truth", a["gt_longitude"], a["gt_latitude"], a["gt_amsl"], step),
               ("GPS track", "#gps", a["longitude"][new_fix], a["latitude"][new_fix], a["gps_altitude"][new_fix], 1)]
     for name, style, lon, lat, alt, st in tracks:

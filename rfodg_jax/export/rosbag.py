@@ -21,13 +21,17 @@ import math
 import shutil
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-from rfodg_jax.dataset import Dataset, DatasetError
+from rfodg_jax.controller import quat_to_rot
+from rfodg_jax.dataset import Dataset, DatasetError, sample_rows
+from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
 
 TYPESTORE = Stores.ROS2_HUMBLE
 WORLD = "world"
@@ -40,21 +44,8 @@ _LATCHED = [Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliabilit
                 avoid_ros_namespace_conventions=False)]
 
 
-def _quat_from_rpy(r, p, y):
-    cr, sr, cp, sp, cy, sy = (math.cos(r / 2), math.sin(r / 2), math.cos(p / 2), math.sin(p / 2),
-                              math.cos(y / 2), math.sin(y / 2))
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy)
-
-
 def _ns(t_s: float) -> int:
     return int(round(float(t_s) * 1e9))
-
-
-def _new_samples(stamp: np.ndarray) -> np.ndarray:
-    """Rows that hold a sample their predecessor did not (the zero-order hold undone)."""
-    s = np.nan_to_num(stamp, nan=-1.0)
-    return np.flatnonzero((s >= 0) & np.r_[True, s[1:] != s[:-1]])
 
 
 class _Bag:
@@ -103,7 +94,7 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         # /tf_static: every mount, once, at t = 0.
         statics = []
         for f in m["tf"]:
-            qw, qx, qy, qz = _quat_from_rpy(*f["rotation_rpy"])
+            qw, qx, qy, qz = (float(v) for v in rpy_to_quat_wxyz(*f["rotation_rpy"]))
             statics.append(TfStamped(header=bag.header(0.0, f["parent"]), child_frame_id=f["child"],
                                      transform=Transform(translation=Vec3(x=f["translation"][0], y=f["translation"][1],
                                                                           z=f["translation"][2]),
@@ -113,7 +104,7 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         t = a["timestamp"]
         Imu = T["sensor_msgs/msg/Imu"]
         acc_var, gyr_var = imu["accel_noise_sigma_mps2"] ** 2, imu["gyro_noise_sigma_radps"] ** 2
-        for i in _new_samples(a["imu_stamp"]):
+        for i in sample_rows(a["imu_stamp"]):
             bag.write("/imu/data", "sensor_msgs/msg/Imu", Imu(
                 header=bag.header(a["imu_stamp"][i], imu.get("frame_id", "imu_link")),
                 orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=np.r_[-1.0, np.zeros(8)],
@@ -124,7 +115,7 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
 
         Fix, Status = T["sensor_msgs/msg/NavSatFix"], T["sensor_msgs/msg/NavSatStatus"]
         hv, vv = gps["horizontal_sigma_m"] ** 2, gps["vertical_sigma_m"] ** 2
-        for i in _new_samples(a["gps_stamp"]):
+        for i in sample_rows(a["gps_stamp"]):
             ok = bool(np.isfinite(a["latitude"][i]))
             bag.write("/gps/fix", "sensor_msgs/msg/NavSatFix", Fix(
                 header=bag.header(a["gps_stamp"][i], gps.get("frame_id", "gps_link")),
@@ -133,7 +124,7 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
                 position_covariance=np.diag([hv, hv, vv]).ravel(), position_covariance_type=2), a["gps_stamp"][i])
 
         Pressure = T["sensor_msgs/msg/FluidPressure"]
-        for i in _new_samples(a["baro_stamp"]):
+        for i in sample_rows(a["baro_stamp"]):
             p = float(a["baro_pressure"][i])
             temp = 288.15 - 0.0065 * float(a["gt_amsl"][i])  # ISA: dp/dh = −ρ g, for the variance only
             sigma_pa = p / (287.053 * temp) * 9.80665 * baro["altitude_noise_sigma_m"]
@@ -142,7 +133,7 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
                 a["baro_stamp"][i])
 
         Range = T["sensor_msgs/msg/Range"]
-        for i in _new_samples(a["lidar_stamp"]):
+        for i in sample_rows(a["lidar_stamp"]):
             r = float(a["lidar_range"][i])
             bag.write("/lidar/range", "sensor_msgs/msg/Range", Range(
                 header=bag.header(a["lidar_stamp"][i], lidar.get("frame_id", "lidar_link")), radiation_type=1,
@@ -174,14 +165,16 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         PoseCov, TwistCov, Twist = (T["geometry_msgs/msg/PoseWithCovariance"], T["geometry_msgs/msg/TwistWithCovariance"],
                                     T["geometry_msgs/msg/Twist"])
         qw, qx, qy, qz = a["qw"], a["qx"], a["qy"], a["qz"]
+        # Odometry's twist is in the child frame (base_link): Rᵀ v for every row at once.
+        R = np.asarray(jax.vmap(quat_to_rot)(jnp.asarray(np.stack([qw, qx, qy, qz], -1))), np.float64)
+        v_body = np.einsum("nij,ni->nj", R, np.stack([a["vel_x"], a["vel_y"], a["vel_z"]], -1).astype(np.float64))
         for i in range(len(t)):
             q = Quat(x=float(qx[i]), y=float(qy[i]), z=float(qz[i]), w=float(qw[i]))
             pos = (float(a["tx"][i]), float(a["ty"][i]), float(a["tz"][i]))
             bag.write("/tf", "tf2_msgs/msg/TFMessage", TFMessage(transforms=[TfStamped(
                 header=bag.header(t[i], WORLD), child_frame_id="base_link",
                 transform=Transform(translation=Vec3(x=pos[0], y=pos[1], z=pos[2]), rotation=q))]), t[i])
-            R = _rot(qw[i], qx[i], qy[i], qz[i])
-            v_b = R.T @ np.array([a["vel_x"][i], a["vel_y"][i], a["vel_z"][i]], float)
+            v_b = v_body[i]
             bag.write("/ground_truth/odom", "nav_msgs/msg/Odometry", Odom(
                 header=bag.header(t[i], WORLD), child_frame_id="base_link",
                 pose=PoseCov(pose=Pose(position=Point(x=pos[0], y=pos[1], z=pos[2]), orientation=q), covariance=np.zeros(36)),
@@ -193,13 +186,6 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
     tmp.rename(path)  # the bag is complete or absent
     tmp.parent.rmdir()
     return counts
-
-
-def _rot(w, x, y, z) -> np.ndarray:
-    w, x, y, z = (float(v) for v in (w, x, y, z))
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def export_rosbag(ds: Dataset, out_dir, flight_ids=None, storage: str = "mcap") -> dict:

@@ -19,6 +19,15 @@ def rpy_to_matrix(rpy) -> np.ndarray:
                      [-sp, cp * sr, cp * cr]])
 
 
+def rpy_to_quat_wxyz(roll, pitch, yaw) -> np.ndarray:
+    """Quaternion (w, x, y, z) of the same fixed-axis roll-pitch-yaw; arrays broadcast, last axis 4."""
+    cr, sr, cp, sp, cy, sy = (np.cos(np.multiply(roll, 0.5)), np.sin(np.multiply(roll, 0.5)),
+                              np.cos(np.multiply(pitch, 0.5)), np.sin(np.multiply(pitch, 0.5)),
+                              np.cos(np.multiply(yaw, 0.5)), np.sin(np.multiply(yaw, 0.5)))
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy], -1)
+
+
 @dataclasses.dataclass(frozen=True)
 class Mount:
     parent: str
