@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pyarrow.parquet as pq
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
@@ -55,8 +56,8 @@ _ROW_FIELDS = [
     ("baro_meas", ("baro_pressure", "AMSL"), np.float32),
     ("lidar_meas", ("lidar_range",), np.float32),
     ("gps_meas", ("gps_x", "gps_y", "gps_altitude"), np.float32),
-    # internal: become other columns on the host
     ("wind_mps", ("wind_x", "wind_y", "wind_z"), np.float32),
+    # internal: become other columns on the host
     ("ref_pos_m", ("ref_x", "ref_y", "ref_z"), np.float32),  # → tracking error in the manifest
     *((f"{n}_k", (f"{n}_k",), np.int32) for n in ("imu", "gps", "baro", "lidar")),  # → *_stamp
 ]
@@ -235,8 +236,6 @@ def inspect_output(out: Path, fp: str, overwrite: bool) -> tuple[dict, bool]:
 
 def _frames_present(out: Path, shard: Path) -> bool:
     """Every frame a shard names is on disk (a shard is written only after its frames are)."""
-    import pyarrow.parquet as pq
-
     names = [n for n in pq.read_schema(shard).names if n in ("image_name", "depth_name")]
     table = pq.read_table(shard, columns=names)
     return all((out / f).exists() for n in names for f in table.column(n).drop_null().to_pylist())
@@ -292,7 +291,7 @@ def generate(cfg: DictConfig) -> Path:
     fp_input = cfg_dict
     if s.mission is not None:
         # the plans' content, not just their paths, makes the dataset: an edited plan is a new dataset
-        files = [Path(f).expanduser() for f in ((s.mission.file,) if isinstance(s.mission.file, str) else s.mission.file)]
+        files = [Path(f).expanduser() for f in s.mission.files]
         fp_input = {**cfg_dict, "mission_sha256": [sha256_of(f) if f.is_file() else None for f in files]}
     fp = mf.fingerprint(fp_input)
     try:
@@ -374,6 +373,13 @@ def generate(cfg: DictConfig) -> Path:
     }
     if mission_block is not None:
         manifest["mission"] = mission_block
+    if s.render.appearance.any:
+        for f, rec in zip(manifest["flights"], looks_rec):
+            f["appearance"] = rec
+    if s.wind.enabled:  # each flight's drawn wind (the same draw init_flight makes)
+        winds = jax.tree_util.tree_map(np.asarray, rollout.draw_winds(s.wind, flight_keys))
+        for j, f in enumerate(manifest["flights"]):
+            f["wind"] = wind_mod.record(jax.tree_util.tree_map(lambda x: x[j], winds), float(durations[j]))
     # The journal first: a run killed from here on leaves a folder that a rerun can take up.
     write_json_atomic(out / "manifest.json", manifest)
     terrain.write_region(region, out / "region")
@@ -383,13 +389,6 @@ def generate(cfg: DictConfig) -> Path:
                                              float(hf.dx_m), float(hf.dy_m))
     _, model = quadrotor.build_model(vp, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
     cp = ctl.make_params(vp, s.controller)
-    if s.render.appearance.any:
-        for f, rec in zip(manifest["flights"], looks_rec):
-            f["appearance"] = rec
-    if s.wind.enabled:  # each flight's drawn wind (the same draw init_flight makes)
-        winds = jax.tree_util.tree_map(np.asarray, rollout.draw_winds(s.wind, flight_keys))
-        for j, f in enumerate(manifest["flights"]):
-            f["wind"] = wind_mod.record(jax.tree_util.tree_map(lambda x: x[j], winds), float(durations[j]))
     render_stage = writer = None
     if s.rendering:
         planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in n_rows))
@@ -426,7 +425,7 @@ def generate(cfg: DictConfig) -> Path:
                 continue
             sl = np.r_[b0:b1, np.full(B - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
             batch_trajs = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs)
-            batch_keys = placement.flight_keys(s.seed, ids[sl])
+            batch_keys = flight_keys[sl]
             T = int(n_rows[b0:b1].max())
             spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
             try:
@@ -446,8 +445,6 @@ def generate(cfg: DictConfig) -> Path:
                     render_stage.render_batch(spool, ids[b0:b1], plan, flight_keys[b0:b1],
                                               jax.tree_util.tree_map(lambda v: v[b0:b1], looks))
                     writer.drain()
-                    for j, r in plan.items():
-                        manifest["flights"][b0 + j]["frames"] = len(r)
                 for (f0, f1), name in zip(shard_ranges, names):
                     rec = _write_shard(out, name, spool, f0 - b0, f1 - b0, ids[f0:f1], n_rows[f0:f1], s, region,
                                        manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
@@ -527,6 +524,7 @@ def _write_shard(out, name, spool, i0, i1, ids, n_rows, s: Settings, region, fli
             "crash_position": [float(p[np.argmax(crashed)]) for p in pos] if crashed.any() else None,
             "tracking_rms_m": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
             "tracking_max_m": float(err[ok].max()) if ok.any() else None,
+            "frames": int(len(rows_with_frames)),
             "shard": name,
         }
         flight_recs[j].update({k: v for k, v in res.items() if k != "flight_id"})

@@ -338,6 +338,10 @@ def test_missing_frames_make_a_rerun_redo_their_shard(rendered, tmp_path):
     before = {s["path"]: (out / s["path"]).stat().st_mtime_ns for s in m["shards"]}
     generate(cfg(*FRAMES, f"output.dir={out}"))
     assert victim.exists()
+    m2 = json.loads((out / "manifest.json").read_text())
+    # The flights of the shards kept from the first run still count their frames.
+    assert m2["summary"]["frames"] == m["summary"]["frames"]
+    assert [f["frames"] for f in m2["flights"]] == [f["frames"] for f in m["flights"]]
     after = {s["path"]: (out / s["path"]).stat().st_mtime_ns for s in json.loads((out / "manifest.json").read_text())["shards"]}
     changed = [k for k in before if before[k] != after[k]]
     assert len(changed) == 1  # only the shard that named the missing frame was redone

@@ -46,6 +46,10 @@ class MissionConfig:
     max_speed_mps: float = 12.0
     max_accel_mps2: float = 4.0
 
+    @property
+    def files(self) -> tuple:
+        return (self.file,) if isinstance(self.file, str) else tuple(self.file)
+
     @classmethod
     def from_cfg(cls, c) -> "MissionConfig":
         if c is None or not c.get("file"):
@@ -91,7 +95,7 @@ def _local_en(lat0, lon0, lat, lon):
 def plan_flights(mc: MissionConfig, region, seed: int, flight_ids):
     """Returns (WaypointPath batch as NumPy, info {mean_agl_m, min_agl_m}, durations (n,), records,
     mission block). With several files, flight i flies file i mod n (many missions in one batch)."""
-    files = (mc.file,) if isinstance(mc.file, str) else tuple(mc.file)
+    files = mc.files
     ids = np.asarray(flight_ids, np.int64)
     parts = [_plan_file(dataclasses.replace(mc, file=f), region, seed, ids[k::len(files)]) for k, f in enumerate(files)]
     order = np.argsort(np.concatenate([np.arange(len(ids))[k::len(files)] for k in range(len(files))]), kind="stable")
