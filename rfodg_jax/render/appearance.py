@@ -19,13 +19,14 @@ import jax.numpy as jnp
 from rfodg_jax.errors import ConfigError
 from rfodg_jax.pytree import pytree_dataclass
 
-# (component, parameter, unit of the drawn value as recorded, conversion to the internal unit)
+# Each component's drawn parameters, named with the unit they are configured and recorded in
+# (to_internal converts them).
 _PARAMS = {
-    "sun": [("azimuth_deg", math.radians), ("elevation_deg", math.radians)],
-    "season": [("hue_shift_deg", math.radians), ("saturation", None)],
-    "haze": [("visibility_km", None)],
-    "exposure": [("ev", None), ("gamma", None)],
-    "noise": [("sigma", None)],
+    "sun": ("azimuth_deg", "elevation_deg"),
+    "season": ("hue_shift_deg", "saturation"),
+    "haze": ("visibility_km",),
+    "exposure": ("ev", "gamma"),
+    "noise": ("sigma",),
 }
 _CHECKS = {
     "elevation_deg": (1.0, 90.0), "saturation": (0.0, 4.0), "visibility_km": (0.01, 1e6), "gamma": (0.1, 10.0),
@@ -54,7 +55,7 @@ class AppearanceConfig:
             on[comp] = bool(cc.get("enabled", False)) if cc is not None else False
             if not on[comp]:
                 continue
-            for name, _ in params:
+            for name in params:
                 r = cc.get(name)
                 try:
                     lo, hi = (float(v) for v in r)
@@ -81,7 +82,7 @@ class AppearanceConfig:
         for comp, params in _PARAMS.items():
             out[comp] = {"enabled": getattr(self, comp)}
             if getattr(self, comp):
-                out[comp].update({n: list(r) for n, r in self.ranges if n in dict(params)})
+                out[comp].update({n: list(r) for n, r in self.ranges if n in params})
         out["sun"]["ambient"] = self.sun_ambient
         out["haze"]["rgb"] = list(self.haze_rgb)
         return out
