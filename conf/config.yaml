@@ -11,8 +11,10 @@ defaults:
   - mission: default
   - environment: calm
   - output: default
-  - override hydra/job_logging: stdout
+  - evaluate: default
   - _self_
+  - experiment: null   # e.g. experiment=paper_taif (conf/experiment/): a whole study in one name
+  - override hydra/job_logging: stdout
 
 seed: 0  # every random draw derives from (seed, flight_id)
 

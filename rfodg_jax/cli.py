@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 log = logging.getLogger("rfodg_jax")
@@ -23,10 +23,20 @@ def main(cfg: DictConfig) -> None:
 
     try:
         out = generate(cfg)
+        print(f"dataset written to {out}")
+        ev = cfg.get("evaluate")
+        if ev is not None and ev.get("after_generate"):
+            from rfodg_jax.evaluate.cli import run_and_report
+            from rfodg_jax.evaluate.config import EvalConfig
+
+            c = OmegaConf.to_container(ev, resolve=True)
+            c.pop("after_generate", None)
+            status = run_and_report(out, EvalConfig.from_cfg(OmegaConf.create(c)))
+            if status:
+                sys.exit(status)
     except RfodgError as e:
         print(f"rfodg-generate: error: {e}", file=sys.stderr)
         sys.exit(2)
-    print(f"dataset written to {out}")
 
 
 if __name__ == "__main__":

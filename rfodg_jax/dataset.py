@@ -12,7 +12,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from rfodg_jax.columns import PAPER_COLUMNS
 from rfodg_jax.errors import RfodgError
+
+# Columns beyond the paper's that readers of a dataset rely on (DESIGN.md's "then at least").
+REQUIRED_EXTRA = ["flight_id", "qw", "qx", "qy", "qz", "gt_latitude", "gt_longitude", "gt_amsl", "terrain_elevation",
+                  "gps_altitude", "baro_pressure", "gps_stamp", "baro_stamp", "lidar_stamp"]
 
 
 def sample_rows(stamp: np.ndarray) -> np.ndarray:
@@ -41,7 +46,13 @@ class Dataset:
         if require_complete and not self.manifest.get("complete"):
             raise DatasetError(f"{self.root}: the dataset is incomplete (an interrupted run); rerun the same "
                                "generate command to finish it")
-        self._shard_of = {fid: s["path"] for s in self.manifest.get("shards", []) for fid in s["flight_ids"]}
+        shards = self.manifest.get("shards", [])
+        if require_complete:
+            missing = [s["path"] for s in shards if not (self.root / s["path"]).is_file()]
+            if missing:
+                raise DatasetError(f"{self.root}: {len(missing)} shard(s) listed in manifest.json are missing: "
+                                   f"{', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}")
+        self._shard_of = {fid: s["path"] for s in shards for fid in s["flight_ids"]}
 
     @property
     def flight_ids(self) -> list[int]:
@@ -54,6 +65,45 @@ class Dataset:
     def sensor(self, name: str) -> dict:
         return self.manifest["sensors"][name]
 
+    @property
+    def shard_paths(self) -> list[str]:
+        return [s["path"] for s in self.manifest.get("shards", [])]
+
+    def check_schema(self, shard: str) -> pa.Schema:
+        """The shard's schema, checked against the dataset contract: the paper's 21 columns first,
+        in the paper's order, then the required extras. Raises DatasetError naming the shard."""
+        path = self.root / shard
+        try:
+            sch = pq.read_schema(path)
+        except (OSError, pa.ArrowInvalid) as e:
+            raise DatasetError(f"shard {path} is not a readable Parquet file: {e}") from None
+        names = sch.names
+        head = names[:len(PAPER_COLUMNS)]
+        if head != PAPER_COLUMNS:
+            bad = next(i for i, (a, b) in enumerate(zip(head + [None] * len(PAPER_COLUMNS), PAPER_COLUMNS)) if a != b)
+            missing = [c for c in PAPER_COLUMNS if c not in names]
+            raise DatasetError(
+                f"shard {path} breaks the column schema: "
+                + (f"missing the paper's column(s) {missing}" if missing else
+                   f"column {bad} is {head[bad]!r} where the paper's order has {PAPER_COLUMNS[bad]!r}"))
+        missing = [c for c in REQUIRED_EXTRA if c not in names]
+        if missing:
+            raise DatasetError(f"shard {path} breaks the column schema: missing column(s) {missing}")
+        return sch
+
+    def iter_flights(self, columns=None, shards=None):
+        """Yield (flight_id, {column: NumPy array}) for every flight, reading each shard once (in
+        the shards' order; flights in a shard sorted by flight_id)."""
+        for shard in shards if shards is not None else self.shard_paths:
+            t = pq.read_table(self.root / shard, columns=None if columns is None else
+                              list(dict.fromkeys(["flight_id", *columns])))
+            arrays = _to_numpy(t)
+            fid = arrays["flight_id"]
+            cuts = np.flatnonzero(np.diff(fid)) + 1
+            for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(fid)]):
+                if hi > lo:
+                    yield int(fid[lo]), {k: v[lo:hi] for k, v in arrays.items()}
+
     def flight(self, flight_id: int, columns=None) -> pa.Table:
         """The rows of one flight, sorted by timestamp."""
         if flight_id not in self._shard_of:
@@ -63,15 +113,7 @@ class Dataset:
 
     def flight_arrays(self, flight_id: int, columns=None) -> dict:
         """{column: NumPy array} of one flight (strings as object arrays, nulls as None)."""
-        t = self.flight(flight_id, columns)
-        out = {}
-        for name in t.column_names:
-            col = t.column(name)
-            if pa.types.is_string(col.type):
-                out[name] = np.asarray(col.to_pylist(), dtype=object)
-            else:
-                out[name] = col.to_numpy(zero_copy_only=False)
-        return out
+        return _to_numpy(self.flight(flight_id, columns))
 
     def image(self, rel_path: str) -> np.ndarray:
         """An RGB frame (H, W, 3) uint8, or a depth frame (H, W) uint16 as stored."""
@@ -80,3 +122,14 @@ class Dataset:
         if img is None:
             raise DatasetError(f"frame {p} is missing or not a readable PNG")
         return img[..., ::-1].copy() if img.ndim == 3 else img
+
+
+def _to_numpy(t: pa.Table) -> dict:
+    out = {}
+    for name in t.column_names:
+        col = t.column(name)
+        if pa.types.is_string(col.type):
+            out[name] = np.asarray(col.to_pylist(), dtype=object)
+        else:
+            out[name] = col.to_numpy(zero_copy_only=False)
+    return out

@@ -15,6 +15,7 @@ from rfodg_jax.trajectories import KIND_NAMES
 FORMAT_VERSION = "1.0"
 # Settings that say where and how a dataset is written, not what it contains.
 _NOT_CONTENT = {"output": {"dir", "overwrite", "progress"}}
+_NOT_CONTENT_GROUPS = {"evaluate"}  # how a dataset is evaluated afterwards
 
 
 def engine_info() -> dict:
@@ -35,6 +36,8 @@ def engine_info() -> dict:
 
 def content_config(cfg: dict) -> dict:
     out = json.loads(json.dumps(cfg))
+    for group in _NOT_CONTENT_GROUPS:
+        out.pop(group, None)
     for group, keys in _NOT_CONTENT.items():
         for k in keys:
             out.get(group, {}).pop(k, None)

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 from rfodg_jax import controller as ctl
 from rfodg_jax import manifest as mf
 from rfodg_jax import default_region, placement, quadrotor, rollout, terrain
+from rfodg_jax.config_values import read_range
 from rfodg_jax.errors import ConfigError, OutputError
 from rfodg_jax.missions.flights import MissionConfig, plan_flights
 from rfodg_jax.wind import WindConfig
@@ -35,7 +36,7 @@ from rfodg_jax.sensors import suite
 from rfodg_jax.sensors.camera import frame_rows, image_names
 from rfodg_jax.render import frames as frames_io
 from rfodg_jax.render import raymarch, stage, texture
-from rfodg_jax.trajectories import position
+from rfodg_jax.trajectories import LOOP_LENGTH_PER_RADIUS, position
 from rfodg_jax.writer import BatchSpool, sha256_of, write_json_atomic, write_shard
 
 log = logging.getLogger("rfodg_jax")
@@ -88,6 +89,7 @@ class Settings:
     first_flight_id: int
     duration_s: float | None
     loops: float | None
+    distance_m: tuple | None  # [low, high] path length per flight, drawn per flight (parametric flights)
     placement: placement.PlacementConfig | None  # parametric flights
     mission: MissionConfig | None  # trajectory=mission
     vehicle: quadrotor.QuadrotorParams
@@ -138,12 +140,15 @@ class Settings:
 
         duration = pos_float(t.get("duration_s"), "trajectory.duration_s", allow_none=True)
         loops = pos_float(t.get("loops"), "trajectory.loops", allow_none=True)
+        distance = None if t.get("distance_m") is None else read_range(t, "distance_m", None, "trajectory", low=0.0)
         is_mission = t.get("name") == "mission"
         if is_mission:
-            if loops is not None:
-                raise ConfigError("trajectory.loops has no meaning for a mission; use trajectory.duration_s to cut it")
-        elif (duration is None) == (loops is None):
-            raise ConfigError("set exactly one of trajectory.duration_s and trajectory.loops (the other to null)")
+            if loops is not None or distance is not None:
+                raise ConfigError("trajectory.loops and trajectory.distance_m have no meaning for a mission; use "
+                                  "trajectory.duration_s to cut it")
+        elif sum(v is not None for v in (duration, loops, distance)) != 1:
+            raise ConfigError("set exactly one of trajectory.duration_s, trajectory.loops and trajectory.distance_m "
+                              "(the others to null)")
         rate = pos_float(ph.rate_hz, "physics.rate_hz")
         row_rate = pos_float(out.row_rate_hz, "output.row_rate_hz")
         sub = rate / row_rate
@@ -175,7 +180,7 @@ class Settings:
             vmap_frames = pos_int(vmap_frames, "render.vmap_frames")
         return cls(
             seed=seed, num_flights=pos_int(t.num_flights, "trajectory.num_flights"), first_flight_id=first,
-            duration_s=duration, loops=loops,
+            duration_s=duration, loops=loops, distance_m=distance,
             placement=None if is_mission else placement.PlacementConfig.from_cfg(t),
             mission=MissionConfig.from_cfg(cfg.get("mission")) if is_mission else None,
             vehicle=quadrotor.QuadrotorParams.from_cfg(cfg.vehicle), controller=ctl.ControllerConfig.from_cfg(cfg.controller),
@@ -277,10 +282,27 @@ def load_terrain(cfg: DictConfig) -> terrain.Region:
                                relief_resolution_m=tc.get("relief_resolution_m"))
 
 
-def flight_durations(s: Settings, trajs) -> np.ndarray:
+def flight_distances_m(s: Settings, ids) -> np.ndarray | None:
+    """Each flight's planned path length, drawn uniformly in trajectory.distance_m from (seed, flight_id)."""
+    if s.distance_m is None:
+        return None
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 0xD157))(placement.flight_keys(s.seed, ids))
+    u = np.asarray(jax.vmap(jax.random.uniform)(keys), np.float64)
+    lo, hi = s.distance_m
+    return lo + u * (hi - lo)
+
+
+def flight_durations(s: Settings, trajs, distances_m=None) -> np.ndarray:
+    """Seconds per flight: trajectory.duration_s, or whole loops (2π/ω each), or the time the
+    reference takes to cover the flight's drawn distance (loop length / loop period)."""
     if s.duration_s is not None:
         return np.full(len(trajs.radius_m), s.duration_s)
-    return s.loops * 2 * np.pi / np.asarray(trajs.omega_radps, np.float64)
+    omega = np.asarray(trajs.omega_radps, np.float64)
+    if distances_m is not None:
+        per_r = np.array([LOOP_LENGTH_PER_RADIUS[int(k)] for k in np.asarray(trajs.kind)])
+        mean_speed = per_r * np.asarray(trajs.radius_m, np.float64) * omega / (2 * np.pi)
+        return np.asarray(distances_m) / mean_speed
+    return s.loops * 2 * np.pi / omega
 
 
 def generate(cfg: DictConfig) -> Path:
@@ -322,8 +344,12 @@ def generate(cfg: DictConfig) -> Path:
         log.info("mission %s: %d flight(s) of %.0f-%.0f s", mission_block["file"], len(ids), durations.min(), durations.max())
     else:
         trajs, info = placement.place_flights(s.seed, ids, hf, s.placement)
-        durations = flight_durations(s, trajs)
+        distances = flight_distances_m(s, ids)
+        durations = flight_durations(s, trajs, distances)
         records = [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))]
+        if distances is not None:
+            for r, d in zip(records, distances):
+                r["planned_distance_m"] = float(d)
         log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
                  s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
     n_rows = np.floor(durations * s.row_rate_hz + 1e-6).astype(np.int64) + 1

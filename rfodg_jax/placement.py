@@ -46,6 +46,7 @@ class PlacementConfig:
     max_speed_mps: float = 12.0
     max_accel_mps2: float = 4.0
     max_attempts: int = 64
+    terrain_elevation_m: tuple = (-1e9, 1e9)  # the terrain under the whole path stays in this band (m AMSL)
 
     @classmethod
     def from_cfg(cls, t) -> "PlacementConfig":
@@ -73,6 +74,8 @@ class PlacementConfig:
             max_speed_mps=float(t.get("max_speed_mps", cls.max_speed_mps)),
             max_accel_mps2=float(t.get("max_accel_mps2", cls.max_accel_mps2)),
             max_attempts=int(t.get("max_attempts", cls.max_attempts)),
+            terrain_elevation_m=cls.terrain_elevation_m if t.get("terrain_elevation_m") is None
+            else read_range(t, "terrain_elevation_m", None, "trajectory"),
         )
         if cfg.max_attempts < 1:
             raise ConfigError("trajectory.max_attempts must be ≥ 1")
@@ -113,6 +116,8 @@ def sample_candidate(key, hf: Heightfield, cfg: PlacementConfig):
         "mean height above terrain within max_mean_agl_m": jnp.mean(agl) <= cfg.max_mean_agl_m,
         "speed within max_speed_mps": jnp.max(jnp.linalg.norm(v, axis=-1)) <= cfg.max_speed_mps,
         "acceleration within max_accel_mps2": jnp.max(jnp.linalg.norm(a, axis=-1)) <= cfg.max_accel_mps2,
+        "terrain under the path within terrain_elevation_m": jnp.all(
+            (ground >= cfg.terrain_elevation_m[0]) & (ground <= cfg.terrain_elevation_m[1])),
     }
     traj = dataclasses.replace(traj, center_m=jnp.array([cx, cy, cz]))
     return traj, checks, {"clearance_m": clearance, "tilt_rad": tilt, "heading_rad": heading, "speed_mps": speed,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rfodg_jax import waypoint_path
 from rfodg_jax.pytree import pytree_dataclass
@@ -21,6 +22,17 @@ from rfodg_jax.waypoint_path import WaypointPath
 CIRCLE, LEMNISCATE = 0, 1
 KIND_NAMES = {CIRCLE: "circle", LEMNISCATE: "lemniscate"}
 KIND_IDS = {v: k for k, v in KIND_NAMES.items()}
+
+
+def _loop_length_per_radius(k: float) -> float:
+    """Length of one loop (ωt over 2π) of cos θ·v1 + sin kθ·v2 with unit radius (trapezoid rule
+    on 2¹⁶ intervals: exact to ~1e-9 for these smooth periodic integrands)."""
+    th = np.linspace(0.0, 2 * np.pi, 1 << 16, endpoint=False)
+    return float(np.mean(np.sqrt(np.sin(th) ** 2 + (k * np.cos(k * th)) ** 2)) * 2 * np.pi)
+
+
+# Loop length / r: 2π for the circle, ≈ 9.43 for the lemniscate.
+LOOP_LENGTH_PER_RADIUS = {CIRCLE: 2 * np.pi, LEMNISCATE: _loop_length_per_radius(2.0)}
 
 
 @pytree_dataclass

@@ -19,14 +19,23 @@ def _coords(lon, lat, alt, step: int) -> str:
     return " ".join(f"{lon[i]:.8f},{lat[i]:.8f},{alt[i]:.2f}" for i in idx)
 
 
+KML_COLUMNS = ["timestamp", "gt_longitude", "gt_latitude", "gt_amsl", "longitude", "latitude", "gps_altitude",
+               "gps_stamp"]
+
+
 def flight_kml(ds: Dataset, flight_id: int, every_s: float = 1.0) -> ET.ElementTree:
-    a = ds.flight_arrays(flight_id, ["timestamp", "gt_longitude", "gt_latitude", "gt_amsl", "longitude", "latitude",
-                                     "gps_altitude", "gps_stamp"])
-    step = max(1, int(round(every_s * ds.row_rate_hz)))
+    return track_kml(f"{ds.root.name} flight {flight_id}", ds.flight_arrays(flight_id, KML_COLUMNS), ds.row_rate_hz,
+                     every_s)
+
+
+def track_kml(name: str, a: dict, row_rate_hz: float, every_s: float = 1.0) -> ET.ElementTree:
+    """A KML 2.2 document of one flight's rows ``a`` (NumPy columns, :data:`KML_COLUMNS` at least):
+    the true path (a vertex every ``every_s``) and the GPS track (a vertex per fix), absolute altitude."""
+    step = max(1, int(round(every_s * row_rate_hz)))
     ET.register_namespace("", KML_NS)
     kml = ET.Element(f"{{{KML_NS}}}kml")
     doc = ET.SubElement(kml, f"{{{KML_NS}}}Document")
-    ET.SubElement(doc, f"{{{KML_NS}}}name").text = f"{ds.root.name} flight {flight_id}"
+    ET.SubElement(doc, f"{{{KML_NS}}}name").text = name
     for sid, colour in (("truth", "ff00ff00"), ("gps", "ff0000ff")):
         st = ET.SubElement(doc, f"{{{KML_NS}}}Style", id=sid)
         ls = ET.SubElement(st, f"{{{KML_NS}}}LineStyle")
@@ -46,14 +55,21 @@ def flight_kml(ds: Dataset, flight_id: int, every_s: float = 1.0) -> ET.ElementT
     return ET.ElementTree(kml)
 
 
+def write_kml(tree: ET.ElementTree, path) -> Path:
+    """Write atomically (a temporary name, then renamed)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tree.write(tmp, encoding="UTF-8", xml_declaration=True)
+    os.replace(tmp, path)
+    return path
+
+
+def kml_name(flight_id: int) -> str:
+    return f"flight_{flight_id:06d}.kml"
+
+
 def export_kml(ds: Dataset, out_dir, flight_ids=None, every_s: float = 1.0) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for fid in flight_ids if flight_ids is not None else ds.flight_ids:
-        path = out_dir / f"flight_{fid:06d}.kml"
-        tmp = path.with_name(path.name + ".tmp")
-        flight_kml(ds, fid, every_s).write(tmp, encoding="UTF-8", xml_declaration=True)
-        os.replace(tmp, path)
-        written.append(path)
-    return written
+    return [write_kml(flight_kml(ds, fid, every_s), out_dir / kml_name(fid))
+            for fid in (flight_ids if flight_ids is not None else ds.flight_ids)]

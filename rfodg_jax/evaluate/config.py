@@ -1,0 +1,59 @@
+"""The evaluation's settings: ``conf/evaluate/default.yaml``, as the job's ``evaluate`` group or
+read directly by ``rfodg-evaluate`` with ``key=value`` overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from rfodg_jax.config_values import read_number
+from rfodg_jax.errors import ConfigError
+from rfodg_jax.evaluate.image_to_map import SiftConfig
+
+DEFAULTS_YAML = Path(__file__).resolve().parents[2] / "conf" / "evaluate" / "default.yaml"
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    out: str | None = None
+    strict: bool = False
+    dem: str | None = None
+    kml_every_s: float = 1.0
+    verify_checksums: bool = True
+    progress: bool = True
+    sift_frames_per_flight: int = 4
+    sift: SiftConfig = SiftConfig()
+    plots: bool = True
+    profile_plots: int = 6
+    path_plots: int = 3
+    sift_figures: int = 2
+
+    @classmethod
+    def from_cfg(cls, c) -> "EvalConfig":
+        c = OmegaConf.merge(OmegaConf.load(DEFAULTS_YAML), c if c is not None else {})
+        known = set(OmegaConf.load(DEFAULTS_YAML))
+        unknown = set(c) - known
+        if unknown:
+            raise ConfigError(f"unknown evaluate option(s) {sorted(unknown)}; known: {sorted(known)}")
+        s, p = c.sift, c.plots
+
+        def count(v, name):
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"evaluate.{name} must be an integer ≥ 0, got {v!r}")
+            return v
+
+        ratio = read_number(s, "ratio", 0.75, "evaluate.sift")
+        if ratio > 1:
+            raise ConfigError(f"evaluate.sift.ratio must be in (0, 1], got {ratio}")
+        sift = SiftConfig(ratio=ratio, ransac_px=read_number(s, "ransac_px", 3.0, "evaluate.sift"),
+                          margin_m=read_number(s, "margin_m", 30.0, "evaluate.sift", positive=False),
+                          min_matches=max(4, count(s.min_matches, "sift.min_matches")))
+        return cls(out=None if c.out is None else str(c.out), strict=bool(c.strict),
+                   dem=None if c.dem is None else str(c.dem),
+                   kml_every_s=read_number(c, "kml_every_s", 1.0, "evaluate"),
+                   verify_checksums=bool(c.verify_checksums), progress=bool(c.progress),
+                   sift_frames_per_flight=count(s.frames_per_flight, "sift.frames_per_flight"), sift=sift,
+                   plots=bool(p.enabled), profile_plots=count(p.profiles, "plots.profiles"),
+                   path_plots=count(p.paths_3d, "plots.paths_3d"), sift_figures=count(p.sift_figures, "plots.sift_figures"))

@@ -1,0 +1,325 @@
+"""Our own consistency checks of a dataset: each compares what the rows say with what the
+manifest promises, or one column with another that must agree.
+
+Per flight, :func:`flight_partials` reduces the rows to sums; :func:`checks` pools them over the
+dataset and decides. A noise σ is estimated from all flights together and passes when it lies
+within a statistical tolerance of the configured σ (3 standard errors of the estimate, at least
+``floor``), so a short test dataset and a large one are judged alike. White-noise σ are estimated
+from first differences, which cancel slowly varying biases and drifts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+
+import numpy as np
+
+from rfodg_jax.dataset import sample_rows
+from rfodg_jax.evaluate.geometry import cast, mount, rotations
+
+SENSOR_STAMPS = ("imu", "gps", "baro", "lidar")
+
+
+@dataclasses.dataclass
+class Check:
+    name: str
+    passed: bool
+    measured: object
+    expected: object
+    detail: str
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class Moments:
+    """Pooled n, Σx, Σx² of a residual (finite values only)."""
+
+    def __init__(self):
+        self.n, self.s, self.ss = 0, 0.0, 0.0
+
+    def add(self, x):
+        x = np.asarray(x, np.float64).ravel()
+        x = x[np.isfinite(x)]
+        self.n += x.size
+        self.s += float(x.sum())
+        self.ss += float((x * x).sum())
+        return self
+
+    def merge(self, o: "Moments"):
+        self.n, self.s, self.ss = self.n + o.n, self.s + o.s, self.ss + o.ss
+        return self
+
+    @property
+    def rms(self) -> float:
+        return math.sqrt(self.ss / self.n) if self.n else float("nan")
+
+
+def _first_diff(x, rows, gap):
+    """Differences of x between consecutive sample rows exactly ``gap`` rows apart (a dropout
+    or crash in between breaks the pair)."""
+    d = np.diff(rows)
+    ok = d == gap
+    return (x[1:] - x[:-1])[ok]
+
+
+def flight_partials(a: dict, manifest: dict, hf, world_frame, dataset_root) -> dict:
+    """The per-flight sums and findings the checks pool. ``a``: the flight's NumPy columns."""
+    rate = float(manifest["rows"]["rate_hz"])
+    sens = manifest["sensors"]
+    crashed = a["crashed"].astype(bool)
+    alive = ~crashed
+    n = len(a["timestamp"])
+    t = a["timestamp"]
+    p = {"rows": n, "flight_rows_expected": None, "problems": []}
+    prob = p["problems"]
+    # --- time
+    if n and (t[0] != 0.0 or np.any(np.abs(np.diff(t) - 1.0 / rate) > 1e-9)):
+        prob.append(("timestamps", "timestamps do not start at 0 and step by 1/rows.rate_hz"))
+    p["stamp_intervals"] = {}
+    for s in SENSOR_STAMPS:
+        col = f"{s}_stamp"
+        if col not in a:
+            continue
+        st = a[col]
+        fin = np.isfinite(st)
+        if np.any(np.diff(st[fin]) < 0) or np.any(st[fin] > t[fin] + 1e-9):
+            prob.append(("sensor_stamps", f"{col} goes backwards or lies after its row's timestamp"))
+        r = float(sens[s]["rate_hz"])
+        u = np.unique(st[fin])
+        if u.size and np.any(np.abs(u * r - np.round(u * r)) > 1e-6):
+            prob.append(("sensor_stamps", f"{col} holds times off the {r:g} Hz sample grid"))
+        p["stamp_intervals"][s] = np.diff(u)
+    # --- camera rows
+    cam = sens.get("camera", {})
+    img = a.get("image_name")
+    p["frames"] = []
+    if img is not None:
+        rows = np.flatnonzero(np.array([v is not None for v in img]))
+        every = int(cam.get("every_n_rows") or 0)
+        if every and np.any(rows % every):
+            prob.append(("camera_rows", "frames on rows that are not multiples of camera.every_n_rows"))
+        if np.any(crashed[rows]):
+            prob.append(("camera_rows", "frames on rows after the crash"))
+        p["frame_rows"] = rows
+        names = [img[r] for r in rows]
+        if "depth_name" in a:
+            names += [a["depth_name"][r] for r in rows if a["depth_name"][r] is not None]
+        p["frames"] = names
+    # --- kinematics: velocity against the position differenced over ≥ 0.1 s (float32 positions
+    # of a few km are quantised to ~0.5 mm, too coarse to difference row by row)
+    k = max(1, int(round(0.1 * rate)))
+    ok_rows = np.flatnonzero(alive)
+    p["velocity"] = Moments()
+    if ok_rows.size > k + 1:
+        last = ok_rows[-1]
+        i0 = np.arange(0, last - k + 1)
+        for ax, v in zip(("tx", "ty", "tz"), ("vel_x", "vel_y", "vel_z")):
+            pos = a[ax].astype(np.float64)
+            vel = a[v].astype(np.float64)
+            c = np.r_[0.0, np.cumsum(0.5 * (vel[1:] + vel[:-1]))]  # trapezoid ∫v over rows, in row units
+            mean_v = (c[i0 + k] - c[i0]) / k
+            p["velocity"].add((pos[i0 + k] - pos[i0]) * rate / k - mean_v)
+    # --- IMU against truth, in imu_link
+    R_imu, _ = mount(manifest, "imu")  # the lever arm of an off-centre IMU is left in the residual
+    irows = sample_rows(a["imu_stamp"]) if "imu_stamp" in a else np.arange(n)
+    irows = irows[alive[irows]]
+    p["imu"] = {}
+    for name, meas, truth in (("gyro", "angular_vel", "gt_angular_vel"), ("accel", "linear_acc", "gt_linear_acc")):
+        m = np.stack([a[f"{meas}_{c}"][irows] for c in "xyz"], 1).astype(np.float64)
+        g = np.stack([a[f"{truth}_{c}"][irows] for c in "xyz"], 1).astype(np.float64) @ R_imu
+        res = m - g
+        p["imu"][name] = {"white": Moments().add(np.concatenate([_first_diff(res[:, j], irows, 1) for j in range(3)])
+                                                 / math.sqrt(2)),
+                          "bias": Moments().add(np.nanmean(res, axis=0) if len(res) else []),
+                          "duration_s": len(irows) / float(sens["imu"]["rate_hz"])}
+    # --- GPS against the antenna's true position
+    R = rotations(a)
+    _, t_gps = mount(manifest, "gps")
+    grows = sample_rows(a["gps_stamp"])
+    grows = grows[alive[grows] & np.isfinite(a["latitude"][grows])]
+    ex, ey = world_frame.from_wgs84(a["longitude"][grows], a["latitude"][grows])
+    ant = np.stack([a["tx"][grows], a["ty"][grows], a["tz"][grows]], 1) + R[grows] @ t_gps
+    res_h = np.stack([ex - ant[:, 0], ey - ant[:, 1]], 1)
+    res_v = a["gps_altitude"][grows] - ant[:, 2]
+    gap = int(round(rate / float(sens["gps"]["rate_hz"])))
+    p["gps"] = {"h": Moments().add(res_h), "v": Moments().add(res_v),
+                "h_white": Moments().add(np.concatenate([_first_diff(res_h[:, j], grows, gap) for j in range(2)]) / math.sqrt(2)),
+                "v_white": Moments().add(_first_diff(res_v, grows, gap) / math.sqrt(2)),
+                "duration_s": float(alive.sum()) / rate}
+    # --- barometer
+    brows = sample_rows(a["baro_stamp"])
+    brows = brows[alive[brows] & np.isfinite(a["AMSL"][brows])]
+    res_b = a["AMSL"][brows].astype(np.float64) - a["gt_amsl"][brows]
+    p["baro"] = {"white": Moments().add(_first_diff(res_b, brows, int(round(rate / float(sens["baro"]["rate_hz"]))))
+                                        / math.sqrt(2))}
+    # --- LiDAR against a ray cast on the world DEM from the true pose
+    lid = sens["lidar"]
+    R_l, t_l = mount(manifest, "lidar")
+    lrows = sample_rows(a["lidar_stamp"])
+    lrows = lrows[alive[lrows]]
+    o = np.stack([a["tx"][lrows], a["ty"][lrows], a["tz"][lrows]], 1) + R[lrows] @ t_l
+    d = R[lrows] @ (R_l @ np.array([0.0, 0.0, -1.0]))
+    true_r = cast(hf, o, d, float(lid["max_range_m"]) + 20.0, n_steps=512)
+    meas_r = a["lidar_range"][lrows].astype(np.float64)
+    in_range = np.isfinite(true_r) & (true_r >= float(lid["min_range_m"])) & (true_r <= float(lid["max_range_m"]))
+    sig = float(lid["range_noise_sigma_m"]) if lid.get("noise", True) else 0.0
+    margin = 4 * sig + 0.05  # near a limit the noise decides
+    clear = np.isfinite(true_r) & (true_r >= float(lid["min_range_m"]) + margin) & (true_r <= float(lid["max_range_m"]) - margin)
+    far = ~np.isfinite(true_r) | (true_r > float(lid["max_range_m"]) + margin) | (true_r < float(lid["min_range_m"]) - margin)
+    p["lidar"] = {"res": Moments().add((meas_r - true_r)[in_range & np.isfinite(meas_r)]),
+                  "missing_returns": int(np.sum(clear & ~np.isfinite(meas_r))),
+                  "phantom_returns": int(np.sum(far & np.isfinite(meas_r))), "samples": int(len(lrows))}
+    return p
+
+
+def _sigma_check(name, m: Moments, expected: float, n_eff: float, floor: float, what: str, noise_on: bool,
+                 abs_tol: float) -> Check:
+    meas = m.rms
+    if m.n == 0:
+        return Check(name, True, None, expected, f"{what}: no samples to measure (skipped)")
+    if not noise_on:
+        return Check(name, meas <= abs_tol, round(meas, 6), 0.0,
+                     f"{what}: noise is off, so the residual must vanish (≤ {abs_tol:g})")
+    tol = max(floor, 3.0 / math.sqrt(max(2.0 * n_eff, 1.0)))
+    ok = abs(meas / expected - 1.0) <= tol if expected > 0 else meas <= abs_tol
+    return Check(name, bool(ok), round(meas, 6), expected,
+                 f"{what}: measured σ {meas:.4g} vs configured {expected:.4g} (ratio {meas / expected if expected else float('nan'):.3f}, "
+                 f"tolerance ±{tol:.0%} from {m.n} samples)")
+
+
+def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bool = True) -> list[Check]:
+    """Pool the per-flight partials (flight order) and decide every check."""
+    root = dataset_root
+    sens = manifest["sensors"]
+    rate = float(manifest["rows"]["rate_hz"])
+    out: list[Check] = []
+    flights = {f["flight_id"]: f for f in manifest["flights"]}
+
+    def problems(kind):
+        return [(fid, msg) for fid, p in parts for k, msg in p["problems"] if k == kind]
+
+    for kind, label in (("timestamps", "timestamps start at 0 and step by 1/rows.rate_hz"),
+                        ("sensor_stamps", "sensor stamps monotonic, on their grid, never after their row"),
+                        ("camera_rows", "frames on camera rows, none after a crash")):
+        pr = problems(kind)
+        out.append(Check(kind, not pr, len(pr), 0, label + ("" if not pr else
+                         ": " + "; ".join(f"flight {f}: {m}" for f, m in pr[:5]))))
+    # row counts
+    bad = [fid for fid, p in parts if flights.get(fid, {}).get("rows") not in (None, p["rows"])]
+    out.append(Check("row_counts", not bad, len(bad), 0, "rows per flight as the manifest lists them"
+                     + (f": flights {bad[:10]} differ" if bad else "")))
+    # sensor rates from stamps
+    for s in SENSOR_STAMPS:
+        iv = [p["stamp_intervals"][s] for _, p in parts if s in p["stamp_intervals"] and p["stamp_intervals"][s].size]
+        if not iv:
+            continue
+        med = float(np.median(np.concatenate(iv)))
+        r = float(sens[s]["rate_hz"])
+        out.append(Check(f"rate_{s}", abs(med * r - 1.0) < 1e-6, round(1.0 / med, 6), r,
+                         f"{s} rate from its stamps: {1.0 / med:.6g} Hz vs configured {r:g} Hz"))
+    cam = sens.get("camera", {})
+    fr = [np.diff(p["frame_rows"]) for _, p in parts if p.get("frame_rows") is not None and len(p["frame_rows"]) > 1]
+    if fr and cam.get("every_n_rows"):
+        med = float(np.median(np.concatenate(fr)))
+        want = rate / int(cam["every_n_rows"])
+        out.append(Check("rate_camera", abs(rate / med - want) < 1e-9, rate / med, want,
+                         f"camera rate from image_name rows: {rate / med:.6g} Hz vs {want:g} Hz"))
+    # frames on disk, and the manifest's frame counts
+    missing, total = [], 0
+    for _, p in parts:
+        total += len(p["frames"])
+        missing += [nm for nm in p["frames"] if not (root / nm).is_file()]
+    out.append(Check("frames_present", not missing, len(missing), 0,
+                     f"every image_name / depth_name names a file ({total} listed)"
+                     + (f": missing {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}" if missing else "")))
+    if cam.get("frames_rendered"):
+        bad = [fid for fid, p in parts if flights.get(fid, {}).get("frames") is not None
+               and len(p.get("frame_rows", [])) != flights[fid]["frames"]]
+        out.append(Check("frame_counts", not bad, len(bad), 0, "frames per flight as the manifest counts them"
+                         + (f": flights {bad[:10]} differ" if bad else "")))
+    # velocity vs position
+    vel = Moments()
+    for _, p in parts:
+        vel.merge(p["velocity"])
+    out.append(Check("velocity_vs_position", vel.n == 0 or vel.rms < 0.02, round(vel.rms, 6), "< 0.02 m/s RMS",
+                     f"vel_* against tx..tz differenced over 0.1 s: RMS difference {vel.rms:.4g} m/s ({vel.n} samples)"))
+    # IMU
+    imu = sens["imu"]
+    on = bool(imu.get("noise", True))
+    for name, sigma, turn_on, rw, unit, abs_tol in (
+            ("gyro", imu["gyro_noise_sigma_radps"], imu["gyro_bias_turn_on_sigma_radps"],
+             imu["gyro_bias_random_walk_radps_per_sqrt_s"], "rad/s", 1e-4),
+            ("accel", imu["accel_noise_sigma_mps2"], imu["accel_bias_turn_on_sigma_mps2"],
+             imu["accel_bias_random_walk_mps2_per_sqrt_s"], "m/s²", 1e-3)):
+        white, bias = Moments(), Moments()
+        dur = []
+        for _, p in parts:
+            white.merge(p["imu"][name]["white"])
+            bias.merge(p["imu"][name]["bias"])
+            dur.append(p["imu"][name]["duration_s"])
+        out.append(_sigma_check(f"imu_{name}_noise", white, sigma, white.n, 0.05,
+                                f"IMU {name} white noise ({unit}) against the physics truth", on, abs_tol))
+        T = float(np.mean(dur)) if dur else 0.0
+        exp_b = math.sqrt(turn_on ** 2 + rw ** 2 * T / 3.0)
+        out.append(_sigma_check(f"imu_{name}_bias", bias, exp_b, bias.n, 0.1,
+                                f"IMU {name} per-flight mean error ({unit}): turn-on bias and random walk", on, abs_tol))
+    # GPS
+    g = sens["gps"]
+    on = bool(g.get("noise", True))
+    h, v, hw, vw = Moments(), Moments(), Moments(), Moments()
+    n_eff = 0.0
+    tau = float(g.get("correlation_time_s", 0.0)) or 1e-9
+    for _, p in parts:
+        h.merge(p["gps"]["h"])
+        v.merge(p["gps"]["v"])
+        hw.merge(p["gps"]["h_white"])
+        vw.merge(p["gps"]["v_white"])
+        n_eff += 1.0 + p["gps"]["duration_s"] / (2.0 * tau)
+    f = float(g.get("correlated_fraction", 0.0))
+    rho = math.exp(-1.0 / (float(g["rate_hz"]) * tau))
+    for name, m, sigma, ne in (("gps_horizontal_noise", h, g["horizontal_sigma_m"], 2 * n_eff),
+                               ("gps_vertical_noise", v, g["vertical_sigma_m"], n_eff)):
+        out.append(_sigma_check(name, m, float(sigma), min(ne, m.n), 0.1, f"GPS {name.split('_')[1]} error (m), "
+                                "white and correlated parts together", on, 0.01))
+    for name, m, sigma in (("gps_horizontal_white", hw, g["horizontal_sigma_m"]), ("gps_vertical_white", vw, g["vertical_sigma_m"])):
+        exp_w = float(sigma) * math.sqrt((1 - f) + f * (1 - rho))
+        out.append(_sigma_check(name, m, exp_w, m.n, 0.05, "GPS fix-to-fix noise (m): the white part and the "
+                                "correlated part's step", on, 0.01))
+    # barometer
+    b = sens["baro"]
+    bw = Moments()
+    for _, p in parts:
+        bw.merge(p["baro"]["white"])
+    out.append(_sigma_check("baro_noise", bw, float(b["altitude_noise_sigma_m"]), bw.n, 0.05,
+                            "barometric altitude white noise (m) against gt_amsl", bool(b.get("noise", True)), 0.01))
+    # LiDAR
+    lid = sens["lidar"]
+    lr = Moments()
+    miss = phantom = samples = 0
+    for _, p in parts:
+        lr.merge(p["lidar"]["res"])
+        miss += p["lidar"]["missing_returns"]
+        phantom += p["lidar"]["phantom_returns"]
+        samples += p["lidar"]["samples"]
+    out.append(_sigma_check("lidar_noise", lr, float(lid["range_noise_sigma_m"]), lr.n, 0.1,
+                            "LiDAR range error (m) against a ray cast on region/dem.tif from the true pose",
+                            bool(lid.get("noise", True)), 0.005))
+    dropout = float((lid.get("dropout") or {}).get("rate_per_s", 0.0)) > 0
+    out.append(Check("lidar_returns", phantom == 0 and (dropout or miss == 0), {"missing": miss, "phantom": phantom},
+                     0, f"a LiDAR return exactly where the terrain is within range ({samples} samples; "
+                     f"{miss} missing{' — dropouts are on' if dropout else ''}, {phantom} beyond the limits)"))
+    if verify_checksums:
+        bad = []
+        for s in manifest.get("shards", []):
+            hsh = hashlib.sha256()
+            with open(root / s["path"], "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 22), b""):
+                    hsh.update(block)
+            if hsh.hexdigest() != s.get("sha256"):
+                bad.append(s["path"])
+        out.append(Check("shard_checksums", not bad, len(bad), 0, "every shard's sha256 as the manifest records it"
+                         + (f": {', '.join(bad[:5])} differ" if bad else "")))
+    return out

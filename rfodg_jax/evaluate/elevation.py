@@ -1,0 +1,90 @@
+"""Elevation accuracy (paper 4.3.2, Table 5): the terrain profile a dataset implies, against the
+source DEM sampled independently (rasterio, bilinear) at the true positions.
+
+Two profiles per flight, at the LiDAR's own samples (10 Hz by default):
+- *measured*: barometric ``AMSL`` minus the LiDAR range, attitude-corrected — the beam leaves
+  ``lidar_link`` along its −z, so the terrain point is p + R·t_lidar + r·R·R_lidar·(0, 0, −1) with
+  the barometric altitude for p's height. The DEM is sampled under that terrain point (true
+  horizontal position); rows without a return are left out.
+- *truth*: ``gt_amsl − AGL`` = ``terrain_elevation`` (the engine's world-grid height under the
+  vehicle), against the source DEM at (``gt_latitude``, ``gt_longitude``): this isolates the
+  terrain pipeline (reprojection and resampling) from the sensors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rfodg_jax.dataset import sample_rows
+from rfodg_jax.evaluate.geometry import rotations
+from rfodg_jax.evaluate.raster import sample_bilinear
+
+
+def error_stats(estimate_m: np.ndarray, dem_m: np.ndarray) -> dict:
+    """RMSE, MAE (m), MAPE (% of the DEM elevation), bias (mean of estimate − DEM), σ, max |e|, n."""
+    e = np.asarray(estimate_m, np.float64) - np.asarray(dem_m, np.float64)
+    ok = np.isfinite(e)
+    e, ref = e[ok], np.asarray(dem_m, np.float64)[ok]
+    if e.size == 0:
+        return {"n": 0, "rmse_m": None, "mae_m": None, "mape_pct": None, "bias_m": None, "std_m": None, "max_abs_m": None}
+    return {"n": int(e.size), "rmse_m": float(np.sqrt(np.mean(e ** 2))), "mae_m": float(np.mean(np.abs(e))),
+            "mape_pct": float(100.0 * np.mean(np.abs(e) / np.abs(ref))), "bias_m": float(np.mean(e)),
+            "std_m": float(np.std(e)), "max_abs_m": float(np.max(np.abs(e)))}
+
+
+def lidar_rows(a: dict) -> np.ndarray:
+    """Rows holding a new LiDAR sample, before any crash."""
+    rows = sample_rows(a["lidar_stamp"])
+    return rows[~a["crashed"][rows].astype(bool)]
+
+
+def profiles(a: dict, lidar_mount, world_frame, dem_path, dem_crs=None) -> dict:
+    """Both profiles of one flight (NumPy columns ``a``) against the DEM at ``dem_path``.
+
+    ``lidar_mount`` is (R_base_lidar, t_base_lidar); ``world_frame`` a
+    :class:`rfodg_jax.geo.WorldFrame` (world x, y → WGS84 for the measured terrain point);
+    ``dem_crs`` None samples the DEM by WGS84 (any source CRS), or names the CRS the world
+    coordinates are already in (a world-frame DEM)."""
+    rows = lidar_rows(a)
+    R = rotations({k: a[k][rows] for k in ("qw", "qx", "qy", "qz")})
+    R_l, t_l = lidar_mount
+    beam_w = R @ (R_l @ np.array([0.0, 0.0, -1.0]))  # (n, 3)
+    lever_w = R @ t_l
+    r = a["lidar_range"][rows].astype(np.float64)
+    x = a["tx"][rows] + lever_w[:, 0] + r * beam_w[:, 0]
+    y = a["ty"][rows] + lever_w[:, 1] + r * beam_w[:, 1]
+    z_meas = a["AMSL"][rows] + lever_w[:, 2] + r * beam_w[:, 2]
+    hit = np.isfinite(r)
+    xh, yh = np.where(hit, x, a["tx"][rows]), np.where(hit, y, a["ty"][rows])
+    if dem_crs is None:
+        lon, lat = world_frame.to_wgs84(xh, yh)
+        dem_hit = sample_bilinear(dem_path, lon, lat, crs="EPSG:4326")
+        dem_under = sample_bilinear(dem_path, a["gt_longitude"][rows], a["gt_latitude"][rows], crs="EPSG:4326")
+    else:
+        dem_hit = sample_bilinear(dem_path, xh, yh)
+        dem_under = sample_bilinear(dem_path, a["tx"][rows], a["ty"][rows])
+    dem_hit = np.where(hit, dem_hit, np.nan)
+    track = np.stack([a["tx"][rows], a["ty"][rows]], axis=1).astype(np.float64)
+    dist_km = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(track, axis=0), axis=1))] / 1000.0
+    truth = a["terrain_elevation"][rows].astype(np.float64)
+    return {
+        "t_s": a["timestamp"][rows], "distance_km": dist_km,
+        "measured_m": np.where(hit, z_meas, np.nan), "dem_at_hit_m": dem_hit,
+        "truth_m": truth, "dem_under_m": dem_under,
+        "returns": int(hit.sum()), "samples": int(len(rows)),
+    }
+
+
+def flight_metrics(p: dict) -> dict:
+    """Table-5 style numbers of one flight's profiles (see :func:`profiles`)."""
+    dem = p["dem_under_m"]
+    finite = dem[np.isfinite(dem)]
+    return {
+        "distance_km": float(p["distance_km"][-1]) if len(p["distance_km"]) else 0.0,
+        "elevation_min_m": float(finite.min()) if finite.size else None,
+        "elevation_max_m": float(finite.max()) if finite.size else None,
+        "lidar_returns": p["returns"], "lidar_samples": p["samples"],
+        "measured": error_stats(p["measured_m"], p["dem_at_hit_m"]),
+        "truth": error_stats(p["truth_m"], p["dem_under_m"]),
+        "dem_samples_off_raster": int(np.sum(~np.isfinite(dem))),
+    }

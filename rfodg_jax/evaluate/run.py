@@ -1,0 +1,240 @@
+"""The evaluation of one dataset: every flight read once (shard by shard), the paper's three
+checks and the consistency checks, then metrics.json, KML, plots and report.md in ``<dataset>/eval``."""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from rfodg_jax.dataset import Dataset, DatasetError
+from rfodg_jax.evaluate import consistency, elevation, image_to_map, reference
+from rfodg_jax.evaluate.config import EvalConfig
+from rfodg_jax.evaluate.geometry import mount, rotations, world_heightfield
+from rfodg_jax.evaluate.raster import RasterError
+from rfodg_jax.export.kml import kml_name, track_kml, write_kml
+from rfodg_jax.geo import WorldFrame
+from rfodg_jax.manifest import engine_info
+from rfodg_jax.writer import write_json_atomic
+
+log = logging.getLogger("rfodg_jax")
+
+# The paper's reported ranges (OS-RFODG, Tables 5 and 6), for the side-by-side tables.
+PAPER = {"elevation_rmse_m": [13.59, 19.50], "sift_precision": [0.70, 0.90], "sift_rmse_max_m": 1.34}
+
+
+def _dem_for(ds: Dataset, cfg: EvalConfig):
+    """(path, crs for world coordinates or None for WGS84 sampling, note) of the DEM the
+    elevation check compares against."""
+    if cfg.dem:
+        p = Path(cfg.dem).expanduser()
+        if not p.is_file():
+            raise DatasetError(f"evaluate.dem: {p} is not a file")
+        return p, None, f"{p} (given)"
+    src = ds.manifest["region"].get("source_dem")
+    if src and Path(src).is_file():
+        return Path(src), None, f"{src} (the source DEM, sampled with rasterio)"
+    world = ds.root / ds.manifest["region"]["dem"]
+    return world, "world", (f"{world} — the source DEM {src} is not on this machine, so the check uses the dataset's "
+                            "own world-frame DEM and tests only the sensors, not the reprojection")
+
+
+def _frame_rows(a, k: int) -> np.ndarray:
+    img = a.get("image_name")
+    if img is None or k == 0:
+        return np.zeros(0, np.int64)
+    rows = np.flatnonzero(np.array([v is not None for v in img]))
+    if len(rows) <= k:
+        return rows
+    return rows[np.unique(np.round(np.linspace(0, len(rows) - 1, k)).astype(int))]
+
+
+def _register_frames(pool, ds, a, rows, man, hf, ortho, cfg, keep):
+    """Submit the registrations of one flight's sampled frames to ``pool`` (OpenCV's SIFT
+    releases the GIL); returns their futures in frame order."""
+    ci = man["sensors"]["camera"]["camera_info"]
+    R_c, t_c = mount(man, "camera")
+    R = rotations({k: a[k][rows] for k in ("qw", "qx", "qy", "qz")})
+
+    def one(j, r):
+        p = np.array([a["tx"][r], a["ty"][r], a["tz"][r]], np.float64)
+        res = image_to_map.register(ds.image(a["image_name"][r]), ci["K"], ci["D"], p + R[j] @ t_c, R[j] @ R_c, hf,
+                                    ortho, cfg.sift, keep_matches=keep)
+        return {**res, "image_name": a["image_name"][r], "t_s": float(a["timestamp"][r])}
+
+    return [pool.submit(one, j, r) for j, r in enumerate(rows)]
+
+
+def _agg(values):
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], np.float64)
+    if v.size == 0:
+        return None
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "min": float(v.min()), "max": float(v.max()),
+            "n": int(v.size)}
+
+
+def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
+    """Evaluate the dataset at ``root``; returns {"out": folder, "metrics": dict, "failed": [check names]}."""
+    t0 = time.time()
+    ds = Dataset(root)
+    man = ds.manifest
+    for shard in ds.shard_paths:
+        ds.check_schema(shard)
+    out = Path(cfg.out).expanduser().resolve() if cfg.out else ds.root / "eval"
+    (out / "kml").mkdir(parents=True, exist_ok=True)
+    wf = man["world_frame"]
+    frame = WorldFrame(origin_lat=float(wf["origin_lat"]), origin_lon=float(wf["origin_lon"]))
+    dem_tif = ds.root / man["region"]["dem"]
+    if not dem_tif.is_file():
+        raise DatasetError(f"{ds.root}: the region DEM {dem_tif} is missing")
+    hf = world_heightfield(dem_tif)
+    dem_path, dem_crs, dem_note = _dem_for(ds, cfg)
+    cam = man["sensors"].get("camera", {})
+    sift_on = cfg.sift_frames_per_flight > 0 and bool(cam.get("frames_rendered"))
+    ortho = None
+    if sift_on:
+        ortho_tif = ds.root / man["region"]["ortho"]
+        if not ortho_tif.is_file():
+            raise DatasetError(f"{ds.root}: the region orthophoto {ortho_tif} is missing")
+        ortho = image_to_map.MapImage.open(ortho_tif)
+    records = {f["flight_id"]: f for f in man["flights"]}
+    ids = ds.flight_ids
+    profile_ids = set(ids[:cfg.profile_plots]) if cfg.plots else set()
+    path_ids = set(ids[:cfg.path_plots]) if cfg.plots else set()
+    lidar_mount = mount(man, "lidar")
+
+    flights, parts, profiles, paths, overview, draws = [], [], {}, {}, {}, []
+    bar = tqdm(total=len(ids), unit="flight", desc="evaluate", disable=not cfg.progress, dynamic_ncols=True)
+    pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)))
+    try:
+        for fid, a in ds.iter_flights():
+            rec = records.get(fid)
+            if rec is None:
+                raise DatasetError(f"{ds.root}: flight {fid} is in a shard but not in manifest.json's flights")
+            futures = []
+            if sift_on:  # frames register in the pool while this thread does the rest of the flight
+                keep = len(draws) < cfg.sift_figures and cfg.plots
+                futures = _register_frames(pool, ds, a, _frame_rows(a, cfg.sift_frames_per_flight), man, hf, ortho,
+                                           cfg, keep)
+            try:
+                al = reference.alignment(man, rec, a)
+            except reference.PlanError as e:
+                raise DatasetError(f"{ds.root}: {e}") from None
+            write_kml(track_kml(f"{ds.root.name} flight {fid}", a, ds.row_rate_hz, cfg.kml_every_s),
+                      out / "kml" / kml_name(fid))
+            try:
+                prof = elevation.profiles(a, lidar_mount, frame, dem_path, dem_crs)
+            except RasterError as e:
+                raise DatasetError(str(e)) from None
+            el = elevation.flight_metrics(prof)
+            parts.append((fid, consistency.flight_partials(a, man, hf, frame, ds.root)))
+            regs = [f.result() for f in futures]
+            for r in regs:
+                d = r.pop("_draw", None)
+                if d is not None and len(draws) < cfg.sift_figures:
+                    draws.append((fid, r, d))
+            ok = [r for r in regs if r["registered"]]
+            err = np.array([r["error_xy_m"] for r in ok]) if ok else np.zeros((0, 2))
+            flights.append({
+                "flight_id": fid, "type": rec.get("type"), "crashed": bool(rec.get("crashed")),
+                "kml": f"kml/{kml_name(fid)}", "alignment": al, "elevation": el,
+                "image_to_map": {
+                    "frames": len(regs), "registered": len(ok),
+                    "precision": float(np.mean([r["precision"] for r in ok])) if ok else None,
+                    "rmse_x_m": float(np.sqrt(np.mean(err[:, 0] ** 2))) if ok else None,
+                    "rmse_y_m": float(np.sqrt(np.mean(err[:, 1] ** 2))) if ok else None,
+                    "frames_detail": regs},
+            })
+            stride = max(1, len(a["tx"]) // 2000)
+            overview[fid] = (a["tx"][::stride].copy(), a["ty"][::stride].copy(), bool(rec.get("crashed")))
+            if fid in profile_ids:
+                profiles[fid] = prof
+            if fid in path_ids:
+                t = a["timestamp"][::stride]
+                paths[fid] = (np.stack([a["tx"][::stride], a["ty"][::stride], a["tz"][::stride]], 1),
+                              reference.reference_positions(man, rec, t))
+            bar.update(1)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        bar.close()
+    checks = consistency.checks(parts, man, ds.root, cfg.verify_checksums)
+    failed = [c.name for c in checks if not c.passed]
+    for c in checks:
+        if not c.passed:
+            log.error("consistency check FAILED: %s — %s", c.name, c.detail)
+
+    all_regs = [r for f in flights for r in f["image_to_map"]["frames_detail"]]
+    ok = [r for r in all_regs if r["registered"]]
+    err = np.array([r["error_xy_m"] for r in ok]) if ok else np.zeros((0, 2))
+    metrics = {
+        "dataset": str(ds.root), "evaluated_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "evaluator": engine_info(), "dataset_engine": man.get("engine"), "fingerprint": man.get("fingerprint"),
+        "settings": {"dem": str(dem_path), "dem_note": dem_note, "sift_frames_per_flight": cfg.sift_frames_per_flight,
+                     "sift": {"ratio": cfg.sift.ratio, "ransac_px": cfg.sift.ransac_px, "margin_m": cfg.sift.margin_m,
+                              "min_matches": cfg.sift.min_matches}, "kml_every_s": cfg.kml_every_s,
+                     "orthophoto_is_shaded_relief": bool(man["region"].get("ortho_is_shaded_relief"))},
+        "paper": PAPER,
+        "aggregate": {
+            "flights": len(flights), "crashed_flights": int(sum(f["crashed"] for f in flights)),
+            "distance_km": _agg([f["elevation"]["distance_km"] for f in flights]),
+            "cross_track_rms_m": _agg([f["alignment"]["cross_track_rms_m"] for f in flights]),
+            "cross_track_max_m": _agg([f["alignment"]["cross_track_max_m"] for f in flights]),
+            "tracking_rms_m": _agg([f["alignment"]["tracking_rms_m"] for f in flights]),
+            "elevation_measured_rmse_m": _agg([f["elevation"]["measured"]["rmse_m"] for f in flights]),
+            "elevation_measured_mae_m": _agg([f["elevation"]["measured"]["mae_m"] for f in flights]),
+            "elevation_measured_mape_pct": _agg([f["elevation"]["measured"]["mape_pct"] for f in flights]),
+            "elevation_truth_rmse_m": _agg([f["elevation"]["truth"]["rmse_m"] for f in flights]),
+            "image_to_map": {
+                "frames": len(all_regs), "registered": len(ok),
+                "registration_rate": len(ok) / len(all_regs) if all_regs else None,
+                "precision": _agg([r["precision"] for r in ok]),
+                "rmse_x_m": float(np.sqrt(np.mean(err[:, 0] ** 2))) if ok else None,
+                "rmse_y_m": float(np.sqrt(np.mean(err[:, 1] ** 2))) if ok else None,
+                "failures": _failure_reasons(all_regs),
+            } if sift_on else None,
+        },
+        "checks": [c.as_dict() for c in checks],
+        "checks_failed": failed,
+        "flights": flights,
+    }
+    figures = {}
+    if cfg.plots:
+        from rfodg_jax.evaluate import plots
+
+        figures = plots.write_all(out, ds, metrics, overview, profiles, paths, draws)
+    metrics["figures"] = figures
+    metrics["wall_time_s"] = round(time.time() - t0, 2)
+    write_json_atomic(out / "metrics.json", _finite(metrics))
+    from rfodg_jax.evaluate import report
+
+    report.write_report(out / "report.md", metrics)
+    return {"out": out, "metrics": metrics, "failed": failed}
+
+
+def _failure_reasons(regs) -> dict:
+    out = {}
+    for r in regs:
+        if not r["registered"]:
+            key = (r["reason"] or "unknown").split(" (")[0]
+            out[key] = out.get(key, 0) + 1
+    return out
+
+
+def _finite(o):
+    """NaN / inf → None, so metrics.json is strict JSON."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(float(o)) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    return o
