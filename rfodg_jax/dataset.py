@@ -118,7 +118,7 @@ class Dataset:
     def image(self, rel_path: str) -> np.ndarray:
         """An RGB frame (H, W, 3) uint8, or a depth frame (H, W) uint16 as stored."""
         p = self.root / rel_path
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
         if img is None:
             raise DatasetError(f"frame {p} is missing or not a readable PNG")
         return img[..., ::-1].copy() if img.ndim == 3 else img

@@ -36,7 +36,7 @@ from rfodg_jax.sensors import suite
 from rfodg_jax.sensors.camera import frame_rows, image_names
 from rfodg_jax.render import frames as frames_io
 from rfodg_jax.render import raymarch, stage, texture
-from rfodg_jax.trajectories import LOOP_LENGTH_PER_RADIUS, position
+from rfodg_jax.trajectories import phase_for_length, position
 from rfodg_jax.writer import BatchSpool, sha256_of, write_json_atomic, write_shard
 
 log = logging.getLogger("rfodg_jax")
@@ -294,14 +294,14 @@ def flight_distances_m(s: Settings, ids) -> np.ndarray | None:
 
 def flight_durations(s: Settings, trajs, distances_m=None) -> np.ndarray:
     """Seconds per flight: trajectory.duration_s, or whole loops (2π/ω each), or the time the
-    reference takes to cover the flight's drawn distance (loop length / loop period)."""
+    reference takes to cover the flight's drawn distance along its path."""
     if s.duration_s is not None:
         return np.full(len(trajs.radius_m), s.duration_s)
     omega = np.asarray(trajs.omega_radps, np.float64)
     if distances_m is not None:
-        per_r = np.array([LOOP_LENGTH_PER_RADIUS[int(k)] for k in np.asarray(trajs.kind)])
-        mean_speed = per_r * np.asarray(trajs.radius_m, np.float64) * omega / (2 * np.pi)
-        return np.asarray(distances_m) / mean_speed
+        r = np.asarray(trajs.radius_m, np.float64)
+        phase = [phase_for_length(k, d / ri) for k, d, ri in zip(np.asarray(trajs.kind), distances_m, r)]
+        return np.asarray(phase) / omega
     return s.loops * 2 * np.pi / omega
 
 

@@ -24,15 +24,28 @@ KIND_NAMES = {CIRCLE: "circle", LEMNISCATE: "lemniscate"}
 KIND_IDS = {v: k for k, v in KIND_NAMES.items()}
 
 
-def _loop_length_per_radius(k: float) -> float:
-    """Length of one loop (ωt over 2π) of cos θ·v1 + sin kθ·v2 with unit radius (trapezoid rule
-    on 2¹⁶ intervals: exact to ~1e-9 for these smooth periodic integrands)."""
-    th = np.linspace(0.0, 2 * np.pi, 1 << 16, endpoint=False)
-    return float(np.mean(np.sqrt(np.sin(th) ** 2 + (k * np.cos(k * th)) ** 2)) * 2 * np.pi)
+_TH = np.linspace(0.0, 2 * np.pi, (1 << 16) + 1)
 
 
+def _unit_arc_length(k: float) -> np.ndarray:
+    """Arc length of cos θ·v1 + sin kθ·v2 (unit radius) from 0 to each θ of _TH (trapezoid rule on
+    2¹⁶ intervals: exact to ~1e-9 for these smooth integrands)."""
+    speed = np.sqrt(np.sin(_TH) ** 2 + (k * np.cos(k * _TH)) ** 2)
+    return np.r_[0.0, np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(_TH))]
+
+
+_ARC = {CIRCLE: _TH.copy(), LEMNISCATE: _unit_arc_length(2.0)}
 # Loop length / r: 2π for the circle, ≈ 9.43 for the lemniscate.
-LOOP_LENGTH_PER_RADIUS = {CIRCLE: 2 * np.pi, LEMNISCATE: _loop_length_per_radius(2.0)}
+LOOP_LENGTH_PER_RADIUS = {k: float(v[-1]) for k, v in _ARC.items()}
+
+
+def phase_for_length(kind: int, length_per_radius) -> np.ndarray:
+    """ωt (rad) at which a flight of this kind has covered ``length_per_radius`` × r of its path
+    (host NumPy; whole loops plus the inverted arc length of the last part)."""
+    arc = _ARC[int(kind)]
+    s = np.asarray(length_per_radius, np.float64)
+    loops = np.floor(s / arc[-1])
+    return loops * 2 * np.pi + np.interp(s - loops * arc[-1], arc, _TH)
 
 
 @pytree_dataclass

@@ -215,16 +215,26 @@ def _cli(*args, cwd):
 
 
 def test_cli_end_to_end_on_the_real_taif_dem(tmp_path, taif_dem):
-    """The real command, through Hydra, on the real SRTM DEM (shaded relief, no orthophoto)."""
+    """The real command, through Hydra, on the real SRTM DEM (shaded relief, no orthophoto): the
+    paper's experiment, shortened, which generates and then evaluates."""
     out = tmp_path / "taif"
-    r = _cli(f"terrain.dem={taif_dem}", "trajectory.num_flights=3", "trajectory.duration_s=2",
-             "output.flights_per_shard=2", f"output.dir={out}", cwd=tmp_path)
+    r = _cli("experiment=paper_taif", f"terrain.dem={taif_dem}", "trajectory.num_flights=3",
+             "trajectory.distance_m=[60,90]", "output.flights_per_shard=2", f"output.dir={out}",
+             "evaluate.sift.frames_per_flight=1", "evaluate.plots.profiles=1", "evaluate.progress=false", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert f"dataset written to {out}" in r.stdout
+    assert f"dataset written to {out}" in r.stdout and f"evaluation written to {out / 'eval'}" in r.stdout
     m = json.loads((out / "manifest.json").read_text())
-    assert m["complete"] and m["region"]["ortho_is_shaded_relief"] and m["summary"]["rows"] == 3 * 401
+    assert m["complete"] and m["region"]["ortho_is_shaded_relief"]
     assert m["region"]["elevation_range_m"][1] > 2000  # the real escarpment
+    for f in m["flights"]:
+        assert 60 <= f["planned_distance_m"] <= 90 and f["type"] in ("circle", "lemniscate")
     assert not any(p.name.startswith(".tmp") for p in out.iterdir())
+    ev = json.loads((out / "eval" / "metrics.json").read_text())
+    assert ev["aggregate"]["flights"] == 3 and ev["checks_failed"] == []
+    for f in ev["flights"]:  # flown in the valleys, as the experiment asks
+        assert 740 <= f["elevation"]["elevation_min_m"] and f["elevation"]["elevation_max_m"] <= 1050
+        assert 0.05 <= f["alignment"]["horizontal_length_km"] <= 0.1
+    assert (out / "eval" / "report.md").is_file()
 
 
 def test_cli_bad_input_exits_2_with_message(tmp_path):

@@ -160,6 +160,16 @@ def test_a_csv_mission_flies_through_the_job(tmp_path, region):
     assert abs(agl[0] - 60.0) < 0.5  # the flight starts at the first waypoint, 60 m above the terrain
     wp0 = np.array(f0["waypoints_world"][0])
     assert math.hypot(t.column("tx").to_numpy()[0] - wp0[0], t.column("ty").to_numpy()[0] - wp0[1]) < 0.01
+    # The evaluation rebuilds the mission's reference from the manifest record alone: its tracking
+    # error is the job's own, which used the reference inside the rollout.
+    from rfodg_jax.dataset import Dataset
+    from rfodg_jax.evaluate.reference import alignment
+
+    ds = Dataset(out)
+    for f in m["flights"]:
+        al = alignment(m, f, ds.flight_arrays(f["flight_id"]))
+        assert al["tracking_rms_m"] == pytest.approx(f["tracking_rms_m"], rel=2e-3, abs=1e-5)
+        assert al["cross_track_max_m"] <= al["tracking_max_m"] + 1e-9
 
 
 @pytest.mark.parametrize("override, text", [

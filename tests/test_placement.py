@@ -68,3 +68,47 @@ def test_bad_trajectory_values_are_refused(key, value, expect):
     with pytest.raises(ConfigError) as e:
         PlacementConfig.from_cfg(t)
     assert f"trajectory.{key}" in str(e.value) and expect in str(e.value)
+
+
+def test_terrain_band_keeps_every_path_over_terrain_in_the_band(sim):
+    """trajectory.terrain_elevation_m (e.g. the paper's valleys): the terrain under the whole
+    placed path lies inside the band, and flights are still placed."""
+    hf = sim["hf"]
+    z = np.asarray(hf.z_m)
+    lo, hi = float(np.percentile(z, 5)), float(np.percentile(z, 60))
+    cfg = dataclasses.replace(CFG, terrain_elevation_m=(lo, hi), max_attempts=256)
+    trajs, _ = place_flights(5, np.arange(6), hf, cfg)
+    for i in range(6):
+        tr = jax.tree_util.tree_map(lambda a: jnp.asarray(a[i]), trajs)
+        t = jnp.linspace(0.0, 2 * np.pi / float(tr.omega_radps), 2000)
+        p = np.asarray(jax.vmap(lambda s: position(tr, s))(t))
+        ground = np.asarray(height_at(hf, jnp.asarray(p[:, 0]), jnp.asarray(p[:, 1])))
+        assert ground.min() >= lo - 2.0 and ground.max() <= hi + 2.0  # 2000 points vs the 256 placed with
+
+
+def test_distance_sets_each_flights_duration_to_cover_it():
+    """trajectory.distance_m: the drawn path length is what the reference covers in the duration
+    (arc length integrated densely), for circles and lemniscates alike."""
+    from conftest import cfg
+
+    from rfodg_jax.pipeline import Settings, flight_distances_m, flight_durations
+    from rfodg_jax.trajectories import Parametric, basis_from_normal
+
+    s = Settings.from_cfg(cfg("trajectory.duration_s=null", "trajectory.distance_m=[3000,15000]"))
+    ids = np.arange(4)
+    d = flight_distances_m(s, ids)
+    assert np.all((d >= 3000) & (d <= 15000)) and len(set(d)) == 4
+    np.testing.assert_array_equal(d, flight_distances_m(s, ids))  # from (seed, flight_id) only
+    n, v1, v2 = (np.asarray(v) for v in basis_from_normal(jnp.array([0.1, 0.0, 1.0]) / np.hypot(0.1, 1.0), 0.3))
+    trajs = Parametric(kind=np.array([0, 1, 0, 1], np.int32), center_m=np.zeros((4, 3), np.float32),
+                       normal=np.tile(n, (4, 1)), v1=np.tile(v1, (4, 1)), v2=np.tile(v2, (4, 1)),
+                       radius_m=np.array([150.0, 200.0, 400.0, 120.0], np.float32),
+                       omega_radps=np.array([0.05, 0.03, 0.02, 0.06], np.float32))
+    T = flight_durations(s, trajs, d)
+    for i in range(4):
+        tr = jax.tree_util.tree_map(lambda a: jnp.asarray(a[i]), trajs)
+        t = np.linspace(0.0, T[i], 20001)  # float32 time: denser sampling measures rounding jitter
+        p = np.asarray(jax.vmap(lambda x: position(tr, x))(jnp.asarray(t)), np.float64)
+        assert np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)) == pytest.approx(d[i], rel=2e-3)
+    with pytest.raises(ConfigError, match="exactly one of trajectory.duration_s, trajectory.loops and trajectory.distance_m"):
+        Settings.from_cfg(cfg("trajectory.distance_m=[3000,15000]"))

@@ -26,7 +26,7 @@ def parse(argv):
     ap.add_argument("--strict", action="store_true", help="exit 1 when a consistency check fails")
     ap.add_argument("--dem", help="DEM GeoTIFF for the elevation check (default: the manifest's source DEM)")
     ap.add_argument("overrides", nargs="*", help="key=value settings of conf/evaluate/default.yaml")
-    return ap.parse_args(argv)
+    return ap.parse_intermixed_args(argv)
 
 
 def config_from_args(args):
@@ -53,7 +53,10 @@ def run_and_report(dataset, cfg) -> int:
     print(f"evaluation written to {res['out']} (report.md, metrics.json): {agg['flights']} flights, "
           f"{len(res['metrics']['checks']) - len(res['failed'])} of {len(res['metrics']['checks'])} checks pass")
     if res["failed"]:
-        print(f"rfodg-evaluate: FAILED checks: {', '.join(res['failed'])}", file=sys.stderr)
+        for c in res["metrics"]["checks"]:
+            if not c["passed"]:
+                print(f"rfodg-evaluate: consistency check FAILED: {c['name']} — {c['detail']}", file=sys.stderr)
+        print(f"rfodg-evaluate: FAILED checks: {', '.join(res['failed'])} (see report.md)", file=sys.stderr)
         return 1 if cfg.strict else 0
     return 0
 

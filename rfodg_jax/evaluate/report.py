@@ -27,7 +27,7 @@ def write_report(path, m: dict) -> Path:
          f"{agg['flights']} flights ({agg['crashed_flights']} crashed), distance per flight "
          f"{_rng(agg['distance_km'])} km",
          f"- elevation reference: {m['settings']['dem_note']}",
-         f"- everything here is also in `metrics.json`; KML tracks are in `kml/` (Google Earth, QGIS; absolute altitude)",
+         "- everything here is also in `metrics.json`; KML tracks are in `kml/` (Google Earth, QGIS; absolute altitude)",
          ""]
     failed = m["checks_failed"]
     L += ["## Summary, beside the paper", "",

@@ -4,7 +4,6 @@ checks and the consistency checks, then metrics.json, KML, plots and report.md i
 from __future__ import annotations
 
 import datetime
-import logging
 import math
 import os
 import time
@@ -24,7 +23,6 @@ from rfodg_jax.geo import WorldFrame
 from rfodg_jax.manifest import engine_info
 from rfodg_jax.writer import write_json_atomic
 
-log = logging.getLogger("rfodg_jax")
 
 # The paper's reported ranges (OS-RFODG, Tables 5 and 6), for the side-by-side tables.
 PAPER = {"elevation_rmse_m": [13.59, 19.50], "sift_precision": [0.70, 0.90], "sift_rmse_max_m": 1.34}
@@ -64,10 +62,15 @@ def _register_frames(pool, ds, a, rows, man, hf, ortho, cfg, keep):
     R = rotations({k: a[k][rows] for k in ("qw", "qx", "qy", "qz")})
 
     def one(j, r):
+        name = a["image_name"][r]
+        try:
+            frame = ds.image(name)
+        except DatasetError:  # reported by the frames_present check, which names the file
+            return {"registered": False, "reason": "frame file missing", "image_name": name, "t_s": float(a["timestamp"][r])}
         p = np.array([a["tx"][r], a["ty"][r], a["tz"][r]], np.float64)
-        res = image_to_map.register(ds.image(a["image_name"][r]), ci["K"], ci["D"], p + R[j] @ t_c, R[j] @ R_c, hf,
-                                    ortho, cfg.sift, keep_matches=keep)
-        return {**res, "image_name": a["image_name"][r], "t_s": float(a["timestamp"][r])}
+        res = image_to_map.register(frame, ci["K"], ci["D"], p + R[j] @ t_c, R[j] @ R_c, hf, ortho, cfg.sift,
+                                    keep_matches=keep)
+        return {**res, "image_name": name, "t_s": float(a["timestamp"][r])}
 
     return [pool.submit(one, j, r) for j, r in enumerate(rows)]
 
@@ -166,9 +169,6 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
         bar.close()
     checks = consistency.checks(parts, man, ds.root, cfg.verify_checksums)
     failed = [c.name for c in checks if not c.passed]
-    for c in checks:
-        if not c.passed:
-            log.error("consistency check FAILED: %s — %s", c.name, c.detail)
 
     all_regs = [r for f in flights for r in f["image_to_map"]["frames_detail"]]
     ok = [r for r in all_regs if r["registered"]]
