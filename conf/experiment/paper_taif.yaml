@@ -11,12 +11,12 @@ defaults:
 
 trajectory:
   name: paper_taif
-  num_flights: 12
+  num_flights: 6                    # six, like the paper's elevation-profile figures (Figs. 7-12)
   duration_s: null
   distance_m: [3000.0, 15000.0]     # the paper's Table 4 spans about 3-15 km per flight
   terrain_elevation_m: [750.0, 1040.0]
   radius_m: [150.0, 400.0]
-  speed_mps: [6.0, 10.0]
+  speed_mps: [4.5, 6.0]             # r·ω: circles fly at this, lemniscates peak at ≈ 2 r·ω (9-12 m/s)
   tilt_deg: [0.0, 10.0]
   clearance_m: [40.0, 60.0]
   max_mean_agl_m: 100.0             # keep the 120 m LiDAR on the ground
@@ -33,4 +33,4 @@ evaluate:
   sift:
     frames_per_flight: 8
   plots:
-    profiles: 12
+    profiles: 6

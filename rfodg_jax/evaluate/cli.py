@@ -49,7 +49,10 @@ def run_and_report(dataset, cfg) -> int:
     from rfodg_jax.evaluate.run import evaluate
 
     res = evaluate(dataset, cfg)
+    from rfodg_jax.evaluate.report import summary_table
+
     agg = res["metrics"]["aggregate"]
+    print("\n".join(summary_table(res["metrics"])))
     print(f"evaluation written to {res['out']} (report.md, metrics.json): {agg['flights']} flights, "
           f"{len(res['metrics']['checks']) - len(res['failed'])} of {len(res['metrics']['checks'])} checks pass")
     if res["failed"]:

@@ -111,8 +111,11 @@ def register(frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = 
     r0 = int(np.clip(np.floor((ortho.y_top_m - y1) / ortho.res_m), 0, H_map))
     r1 = int(np.clip(np.ceil((ortho.y_top_m - y0) / ortho.res_m), 0, H_map))
     out.update(truth_xy_m=[float(truth[0]), float(truth[1])], gsd_m=float(gsd))
-    if c1 - c0 < 8 or r1 - r0 < 8:
+    if c1 <= c0 or r1 <= r0:
         return {**out, "reason": "the footprint lies outside the orthophoto"}
+    if c1 - c0 < 8 or r1 - r0 < 8:
+        return {**out, "reason": f"the orthophoto is too coarse for the frame ({ortho.res_m:.1f} m/px map, "
+                                 f"{gsd:.2f} m/px frame: a {c1 - c0}×{r1 - r0} px crop)"}
     s = ortho.res_m / gsd
     crop = cv2.resize(ortho.crop(r0, r1, c0, c1), None, fx=s, fy=s,
                       interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA)
