@@ -11,7 +11,9 @@ Measures, on the default region, for each batch size:
     (simulated flight-seconds per wall second, summed over flights);
   * the renderer alone (--render-batches): 320×240 frames/s of the JAX ray-march, device time only,
     and render + PNG writing through the job's worker pool (frames/s on disk);
-  * optionally (--e2e) the whole job to disk: rows/s and frames/s written and peak host memory.
+  * optionally (--e2e) the whole job to disk: rows/s and frames/s written and peak host memory;
+  * optionally (--evaluate DATASET ...) rfodg-evaluate on existing datasets, with and without the
+    SIFT check: flights/s and rows/s, and the projected time for 1,000 such flights.
 """
 
 from __future__ import annotations
@@ -148,9 +150,28 @@ def bench_e2e(flights: int, seconds: float) -> dict:
             "shard_bytes_per_row": size / rows, "peak_host_mb": peak_kb / 1024}
 
 
+def bench_evaluate(dataset: Path, sift_frames: int) -> dict:
+    from rfodg_jax.evaluate.config import EvalConfig
+    from rfodg_jax.evaluate.run import evaluate
+
+    with tempfile.TemporaryDirectory() as d:
+        cfg = EvalConfig.from_cfg(OmegaConf.create({"out": d, "progress": False,
+                                                    "sift": {"frames_per_flight": sift_frames}}))
+        t0 = time.perf_counter()
+        res = evaluate(dataset, cfg)
+        wall = time.perf_counter() - t0
+    m = res["metrics"]
+    n = m["aggregate"]["flights"]
+    rows = sum(f["alignment"]["rows_compared"] for f in m["flights"])
+    i2m = m["aggregate"]["image_to_map"] or {}
+    return {"bench": "evaluate", "batch": n, "dataset": str(dataset), "sift_frames_per_flight": sift_frames,
+            "frames_registered": i2m.get("registered", 0), "frames_tried": i2m.get("frames", 0), "wall_s": round(wall, 2),
+            "flights_per_s": n / wall, "rows_per_s": rows / wall, "projected_1000_flights_s": round(1000 * wall / n, 1)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--batches", type=int, nargs="+", default=[64, 256, 1024])
+    ap.add_argument("--batches", type=int, nargs="*", default=[64, 256, 1024])
     ap.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per timing")
     ap.add_argument("--chunk-s", type=float, default=5.0)
     ap.add_argument("--contact", choices=["off", "on", "both"], default="both")
@@ -162,6 +183,7 @@ def main():
     ap.add_argument("--no-png", action="store_true", help="renderer alone, without the PNG writing run")
     ap.add_argument("--e2e", type=int, nargs="*", default=[], help="flight counts for end-to-end runs to disk")
     ap.add_argument("--e2e-seconds", type=float, default=60.0)
+    ap.add_argument("--evaluate", type=Path, nargs="*", default=[], help="datasets to time rfodg-evaluate on")
     ap.add_argument("--json", type=Path, default=Path("bench_results") / f"bench-{platform.node()}.json")
     a = ap.parse_args()
 
@@ -188,10 +210,17 @@ def main():
         results.append(r)
         print(f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s {r['frames_per_s']:.3g} frames/s wall {r['wall_s']} s", flush=True)
 
+    for ds in a.evaluate:
+        for k in (0, 4):
+            r = bench_evaluate(ds, k)
+            results.append(r)
+            print(f"  evaluate {ds.name} sift={k}/flight {r['flights_per_s']:.3g} flights/s, 1000 flights ≈ "
+                  f"{r['projected_1000_flights_s']} s", flush=True)
+
     dev = device_name()
     print(f"\ndevice: {dev}   jax {jax.__version__}   host cores: {len(os.sched_getaffinity(0))}")
     print(f"{'bench':8} {'batch':>7} {'contact':>7} {'steps/s':>10} {'rows/s':>10} {'RTF':>9} {'compile s':>9} {'wall s':>7}")
-    for r in (r for r in results if r["bench"] != "render"):
+    for r in (r for r in results if r["bench"] not in ("render", "evaluate")):
         print(f"{r['bench']:8} {r['batch']:>7} {str(r.get('terrain_contact', '-')):>7} {r.get('steps_per_s', float('nan')):>10.3g} "
               f"{r['rows_per_s']:>10.3g} {r.get('real_time_factor', float('nan')):>9.3g} {r.get('compile_s', '-')!s:>9} {r['wall_s']:>7}")
     rr = [r for r in results if r["bench"] == "render"]
@@ -200,6 +229,12 @@ def main():
         for r in rr:
             print(f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['frames_per_s']:>10.3g} "
                   f"{r.get('render_png_frames_per_s', float('nan')):>9.3g} {r.get('png_kb_per_frame', float('nan')):>8.1f} {r['compile_s']:>9}")
+    ev = [r for r in results if r["bench"] == "evaluate"]
+    if ev:
+        print(f"\n{'evaluate':8} {'flights':>7} {'SIFT/fl':>7} {'flights/s':>9} {'rows/s':>9} {'1000 fl s':>9}")
+        for r in ev:
+            print(f"{'':8} {r['batch']:>7} {r['sift_frames_per_flight']:>7} {r['flights_per_s']:>9.3g} {r['rows_per_s']:>9.3g} "
+                  f"{r['projected_1000_flights_s']:>9}")
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps({"device": dev, "jax": jax.__version__, "results": results}, indent=1))
     print(f"\nwrote {a.json}")

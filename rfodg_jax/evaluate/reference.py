@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 
 from rfodg_jax.missions import path as mpath
 from rfodg_jax.trajectories import KIND_IDS, Parametric, position
+from rfodg_jax.waypoint_path import stack_paths
 
 
 class PlanError(ValueError):
@@ -49,7 +50,9 @@ def reference_positions(manifest: dict, flight: dict, t_s: np.ndarray) -> np.nda
         except (KeyError, ValueError) as e:
             raise PlanError(f"flight {flight.get('flight_id')}: its mission record cannot rebuild the "
                                  f"reference ({e})") from None
-        return mpath.evaluate(p["breaks_s"], p["coef_m"], t_s)
+        # the same float32 JAX path the job flew (WaypointPath), not SciPy's float64 PPoly
+        wp = jax.tree_util.tree_map(lambda v: jnp.asarray(v[0]), stack_paths([p]))
+        return np.asarray(_positions()(wp, jnp.asarray(t_s, jnp.float32)), np.float64)
     raise PlanError(f"flight {flight.get('flight_id')}: unknown trajectory type {kind!r}")
 
 

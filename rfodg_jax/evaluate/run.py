@@ -92,6 +92,8 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
         ds.check_schema(shard)
     out = Path(cfg.out).expanduser().resolve() if cfg.out else ds.root / "eval"
     (out / "kml").mkdir(parents=True, exist_ok=True)
+    for stale in ("metrics.json", "report.md"):  # written last: their presence means a finished evaluation
+        (out / stale).unlink(missing_ok=True)
     wf = man["world_frame"]
     frame = WorldFrame(origin_lat=float(wf["origin_lat"]), origin_lon=float(wf["origin_lon"]))
     dem_tif = ds.root / man["region"]["dem"]

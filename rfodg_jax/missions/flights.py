@@ -205,7 +205,7 @@ def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
         lon_w, lat_w = frame.to_wgs84(P[:, 0], P[:, 1])
         recs.append({
             "type": "mission", "mission_file": m.source, "duration": p["duration_s"],
-            "waypoints_world": [[round(float(v), 3) for v in row] for row in P],
+            "waypoints_world": [[float(v) for v in row] for row in P],  # unrounded: the reference rebuilds exactly
             "waypoints_wgs84": [[float(a), float(b), round(float(z), 3)] for a, b, z in zip(lon_w, lat_w, P[:, 2])],
             "waypoint_kinds": kinds, "holds_s": [float(h) for h in holds], "speeds_mps": [float(v) for v in speeds],
             "peak_speed_mps": p["peak_speed_mps"], "peak_accel_mps2": p["peak_accel_mps2"],
