@@ -22,6 +22,12 @@ hydra:
   # Hydra writes nothing of its own: the resolved config is stored in the dataset's manifest.json.
   run:
     dir: .
+  sweep:  # -m: one dataset per job, in <dir>/<job number>, indexed in <dir>/sweep_index.json
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  callbacks:
+    sweep_index:
+      _target_: rfodg_jax.sweep.IndexCallback
   output_subdir: null
   job:
     chdir: false

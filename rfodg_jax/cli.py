@@ -21,9 +21,20 @@ def main(cfg: DictConfig) -> None:
     from rfodg_jax.errors import RfodgError
     from rfodg_jax.pipeline import generate
 
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    hc = HydraConfig.get()
     try:
-        out = generate(cfg)
+        sweep = None
+        if hc.mode == RunMode.MULTIRUN:
+            from rfodg_jax import sweep as sweep_mod
+
+            sweep = sweep_mod.prepare_job(cfg, hc)
+        out = generate(cfg, sweep=sweep)
         print(f"dataset written to {out}")
+        if sweep is not None:
+            sweep_mod.write_index(sweep["sweep_dir"])
         ev = cfg.get("evaluate")
         if ev is not None and ev.get("after_generate"):
             from rfodg_jax.evaluate.cli import run_and_report

@@ -305,8 +305,9 @@ def flight_durations(s: Settings, trajs, distances_m=None) -> np.ndarray:
     return s.loops * 2 * np.pi / omega
 
 
-def generate(cfg: DictConfig) -> Path:
-    """Run the job for a composed Hydra config; returns the dataset folder."""
+def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
+    """Run the job for a composed Hydra config; returns the dataset folder. ``sweep``: the job's
+    record in a Hydra multirun (:mod:`rfodg_jax.sweep`), stored in the manifest."""
     t_start = time.time()
     s = Settings.from_cfg(cfg)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True)
@@ -399,6 +400,8 @@ def generate(cfg: DictConfig) -> Path:
     }
     if mission_block is not None:
         manifest["mission"] = mission_block
+    if sweep is not None:
+        manifest["sweep"] = sweep
     if s.render.appearance.any:
         for f, rec in zip(manifest["flights"], looks_rec):
             f["appearance"] = rec
