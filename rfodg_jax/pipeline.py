@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from rfodg_jax import controller as ctl
 from rfodg_jax import manifest as mf
-from rfodg_jax import default_region, placement, quadrotor, rollout, terrain
+from rfodg_jax import default_region, placement, quadrotor, rollout, sharding, terrain
 from rfodg_jax.config_values import read_range
 from rfodg_jax.errors import ConfigError, OutputError
 from rfodg_jax.missions.flights import MissionConfig, plan_flights
@@ -109,6 +109,7 @@ class Settings:
     render: raymarch.RenderConfig
     vmap_frames: int | None
     wind: WindConfig
+    shard: bool = True  # spread each batch over all local devices (physics.shard)
 
     @property
     def rendering(self) -> bool:
@@ -191,6 +192,7 @@ class Settings:
             sensors=suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate),
             render=raymarch.RenderConfig.from_cfg(rc), vmap_frames=vmap_frames,
             wind=WindConfig.from_cfg((cfg.get("environment") or {}).get("wind")),
+            shard=bool(ph.get("shard", True)),
         )
 
 
@@ -417,6 +419,9 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m),
                                              float(hf.dx_m), float(hf.dy_m))
     _, model = quadrotor.build_model(vp, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
+    # One batch spreads over every local device (flights split, terrain and model replicated);
+    # the compiled batch is padded to a multiple of the device count.
+    mesh = sharding.flight_mesh() if s.shard else None
     cp = ctl.make_params(vp, s.controller)
     render_stage = writer = None
     if s.rendering:
@@ -429,13 +434,16 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
                                        on_done=fbar.update)
         scene = raymarch.make_scene(hf, texture.texture_of(region))
         render_stage = stage.RenderStage(s.render, s.sensors.camera, scene, raymarch.camera_for(s.sensors.camera),
-                                         writer, chunk, vmap_frames)
+                                         writer, chunk, vmap_frames, mesh)
 
     B = min(s.batch_size, s.num_flights)  # batch_size is whole shards, so batches never split a shard
     batches = [(b0, min(b0 + B, s.num_flights)) for b0 in range(0, s.num_flights, B)]
+    B_dev = sharding.round_batch(B, mesh)
+    model, hf_dev, cp = sharding.replicate((model, hf, cp), mesh)
     total_rows = int(n_rows.sum())
-    log.info("simulating %d flights in %d batch(es) of %d on %s, %s", s.num_flights, len(batches), B,
-             jax.default_backend(), "MJX terrain contact" if s.terrain_contact else "height-query crash check")
+    log.info("simulating %d flights in %d batch(es) of %d on %s%s, %s", s.num_flights, len(batches), B,
+             jax.default_backend(), f" × {sharding.device_count(mesh)} devices" if mesh is not None else "",
+             "MJX terrain contact" if s.terrain_contact else "height-query crash check")
     bar = tqdm(total=total_rows, unit="row", unit_scale=True, desc="flights 0/%d" % s.num_flights,
                disable=not s.progress, dynamic_ncols=True)
     shard_recs = {}
@@ -452,16 +460,17 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
                 bar.update(int(n_rows[b0:b1].sum()))
                 bar.set_description(f"flights {flights_done}/{s.num_flights}")
                 continue
-            sl = np.r_[b0:b1, np.full(B - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
-            batch_trajs = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs)
-            batch_keys = flight_keys[sl]
+            sl = np.r_[b0:b1, np.full(B_dev - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
+            batch_trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs),
+                                                 mesh)
+            batch_keys = sharding.shard_flights(jnp.asarray(flight_keys)[sl], mesh)
             T = int(n_rows[b0:b1].max())
             spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
             try:
                 states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys, wind_cfg=s.wind)
                 for r0 in range(0, T, s.chunk_rows):
                     states, rows = rollout.simulate_chunk(
-                        model, hf, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
+                        model, hf_dev, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
                         terrain_contact=s.terrain_contact, sensors_cfg=s.sensors, wind_cfg=s.wind,
                         collision_radius_m=vp.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
                     n_valid = min(s.chunk_rows, T - r0)

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rfodg_jax import sharding
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render.frames import FrameWriter
 from rfodg_jax.render.raymarch import (Camera, RenderConfig, Scene, appearance_key, frame_key, render_frames)
@@ -40,9 +41,13 @@ def depth_names(names: list) -> list:
 
 class RenderStage:
     def __init__(self, rcfg: RenderConfig, cam_cfg: CameraConfig, scene: Scene, cam: Camera, writer: FrameWriter,
-                 chunk_frames: int, vmap_frames: int):
-        self.rcfg, self.cam_cfg, self.scene, self.cam, self.writer = rcfg, cam_cfg, scene, cam, writer
+                 chunk_frames: int, vmap_frames: int, mesh=None):
+        self.rcfg, self.cam_cfg, self.writer = rcfg, cam_cfg, writer
         self.chunk, self.vmap = chunk_frames, vmap_frames
+        # Frames side by side (vmap) split over the devices like flights; a lax.map over frames
+        # (vmap_frames < chunk, the CPU's choice) stays on one device.
+        self.mesh = mesh if mesh is not None and vmap_frames == chunk_frames and chunk_frames % mesh.devices.size == 0 else None
+        self.scene, self.cam = sharding.replicate((scene, cam), self.mesh)
 
     def plan(self, spool, n_local: int, n_rows) -> dict:
         """{local flight index: row indices with a frame} for the batch's real flights."""
@@ -74,8 +79,9 @@ class RenderStage:
 
         def dispatch(c0):
             sl = np.minimum(np.arange(c0, c0 + C), n - 1)  # pad the last chunk by repeating a frame
-            return render_frames(self.rcfg, self.scene, self.cam, jnp.asarray(pos[sl]), jnp.asarray(quat[sl]),
-                                 jax.tree_util.tree_map(lambda v: v[sl], looks_f), keys[sl], vmap_frames=self.vmap)
+            p, q, lk, k = sharding.shard_flights((jnp.asarray(pos[sl]), jnp.asarray(quat[sl]),
+                                                  jax.tree_util.tree_map(lambda v: v[sl], looks_f), keys[sl]), self.mesh)
+            return render_frames(self.rcfg, self.scene, self.cam, p, q, lk, k, vmap_frames=self.vmap)
 
         starts = list(range(0, n, C))
         nxt = dispatch(starts[0])
