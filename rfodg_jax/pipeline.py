@@ -14,6 +14,7 @@ import math
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -448,11 +449,73 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
                disable=not s.progress, dynamic_ncols=True)
     shard_recs = {}
     flights_done = 0
+
+    def simulate(b0, b1) -> tuple:
+        """The batch's rows into a spool on disk. Chunk k+1 is dispatched to the device before chunk
+        k is copied to the host, so the device never waits for the copy."""
+        sl = np.r_[b0:b1, np.full(B_dev - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
+        batch_trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs),
+                                             mesh)
+        batch_keys = sharding.shard_flights(jnp.asarray(flight_keys)[sl], mesh)
+        T = int(n_rows[b0:b1].max())
+        spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
+        try:
+            states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys, wind_cfg=s.wind)
+            starts = list(range(0, T, s.chunk_rows))
+
+            def dispatch(states, r0):
+                return rollout.simulate_chunk(
+                    model, hf_dev, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
+                    terrain_contact=s.terrain_contact, sensors_cfg=s.sensors, wind_cfg=s.wind,
+                    collision_radius_m=vp.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
+
+            nxt = dispatch(states, starts[0])
+            for k, r0 in enumerate(starts):
+                states, rows = nxt
+                if k + 1 < len(starts):
+                    nxt = dispatch(states, starts[k + 1])
+                n_valid = min(s.chunk_rows, T - r0)
+                spool.put(r0, rows_to_columns(rows), n_valid)
+                bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
+            return spool, np.asarray(states.crash_time_s)
+        except BaseException:
+            spool.close()
+            raise
+
+    def finish(b0, b1, shard_ranges, names, spool, crash_t):
+        """Frames, then shards, then the journal, of one simulated batch (on the writer thread)."""
+        nonlocal flights_done
+        try:
+            plan = {}
+            if render_stage is not None:  # frames first: a shard is written only once its frames are
+                plan = render_stage.plan(spool, b1 - b0, n_rows[b0:b1])
+                render_stage.render_batch(spool, ids[b0:b1], plan, flight_keys[b0:b1],
+                                          jax.tree_util.tree_map(lambda v: v[b0:b1], looks))
+                writer.drain()
+            for (f0, f1), name in zip(shard_ranges, names):
+                rec = _write_shard(out, name, spool, f0 - b0, f1 - b0, ids[f0:f1], n_rows[f0:f1], s, region,
+                                   manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
+                                   {j - (f0 - b0): plan[j] for j in range(f0 - b0, f1 - b0) if j in plan})
+                shard_recs[name] = rec
+        finally:
+            spool.close()
+        flights_done += b1 - b0
+        bar.set_description(f"flights {flights_done}/{s.num_flights}")
+        manifest["shards"] = [shard_recs[k] for k in sorted(shard_recs)]
+        write_json_atomic(out / "manifest.json", manifest)  # journal: a rerun resumes from here
+
+    # Streaming: batch k is rendered and written on one writer thread while the device simulates
+    # batch k+1; at most two batches are in flight (one simulating, one being written).
+    finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rfodg-writer")
+    pending = None
     try:
         for b0, b1 in batches:
             shard_ranges = [(f0, min(f0 + s.flights_per_shard, b1)) for f0 in range(b0, b1, s.flights_per_shard)]
             names = [f"shards/part-{f0 // s.flights_per_shard:05d}.parquet" for f0, _ in shard_ranges]
             if all(n in done for n in names):
+                if pending is not None:  # the manifest is the writer thread's while it writes
+                    pending.result()
+                    pending = None
                 for n in names:
                     shard_recs[n] = done[n]
                 _restore_flight_results(manifest, done, names, b0, b1)
@@ -460,41 +523,18 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
                 bar.update(int(n_rows[b0:b1].sum()))
                 bar.set_description(f"flights {flights_done}/{s.num_flights}")
                 continue
-            sl = np.r_[b0:b1, np.full(B_dev - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
-            batch_trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs),
-                                                 mesh)
-            batch_keys = sharding.shard_flights(jnp.asarray(flight_keys)[sl], mesh)
-            T = int(n_rows[b0:b1].max())
-            spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
-            try:
-                states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys, wind_cfg=s.wind)
-                for r0 in range(0, T, s.chunk_rows):
-                    states, rows = rollout.simulate_chunk(
-                        model, hf_dev, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
-                        terrain_contact=s.terrain_contact, sensors_cfg=s.sensors, wind_cfg=s.wind,
-                        collision_radius_m=vp.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
-                    n_valid = min(s.chunk_rows, T - r0)
-                    spool.put(r0, rows_to_columns(rows), n_valid)
-                    bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
-                crash_t = np.asarray(states.crash_time_s)
-                plan = {}
-                if render_stage is not None:  # frames first: a shard is written only once its frames are
-                    plan = render_stage.plan(spool, b1 - b0, n_rows[b0:b1])
-                    render_stage.render_batch(spool, ids[b0:b1], plan, flight_keys[b0:b1],
-                                              jax.tree_util.tree_map(lambda v: v[b0:b1], looks))
-                    writer.drain()
-                for (f0, f1), name in zip(shard_ranges, names):
-                    rec = _write_shard(out, name, spool, f0 - b0, f1 - b0, ids[f0:f1], n_rows[f0:f1], s, region,
-                                       manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
-                                       {j - (f0 - b0): plan[j] for j in range(f0 - b0, f1 - b0) if j in plan})
-                    shard_recs[name] = rec
-            finally:
-                spool.close()
-            flights_done += b1 - b0
-            bar.set_description(f"flights {flights_done}/{s.num_flights}")
-            manifest["shards"] = [shard_recs[k] for k in sorted(shard_recs)]
-            write_json_atomic(out / "manifest.json", manifest)  # journal: a rerun resumes from here
+            spool, crash_t = simulate(b0, b1)
+            if pending is not None:
+                try:
+                    pending.result()
+                except BaseException:
+                    spool.close()
+                    raise
+            pending = finisher.submit(finish, b0, b1, shard_ranges, names, spool, crash_t)
+        if pending is not None:
+            pending.result()
     finally:
+        finisher.shutdown(wait=True)
         bar.close()
         if writer is not None:
             writer.close()
@@ -508,11 +548,19 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
         "frames": int(sum(f.get("frames", 0) for f in manifest["flights"])),
         "tracking_rms_m_median": float(np.median([f["tracking_rms_m"] for f in manifest["flights"]])),
         "wall_time_s": round(time.time() - t_start, 2), "jax_backend": jax.default_backend(),
+        "devices": sharding.device_count(mesh), "device_memory_peak_mb": _device_peak_mb(),
     }
     manifest["shards"] = [shard_recs[k] for k in sorted(shard_recs)]
     manifest["complete"] = True
     write_json_atomic(out / "manifest.json", manifest)
     return out
+
+
+def _device_peak_mb():
+    """Peak bytes in use on the busiest local device, MB (None where the backend does not say, e.g. CPU)."""
+    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in jax.local_devices()]
+    peaks = [p for p in peaks if p is not None]
+    return round(max(peaks) / 2**20, 1) if peaks else None
 
 
 def _restore_flight_results(manifest, done, names, b0, b1):

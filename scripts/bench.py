@@ -147,7 +147,58 @@ def bench_e2e(flights: int, seconds: float) -> dict:
     return {"bench": "e2e", "batch": flights, "sim_seconds": seconds, "wall_s": round(wall, 2),
             "job_s": m["summary"]["wall_time_s"], "rows_per_s": rows / wall, "rows": rows,
             "frames": m["summary"]["frames"], "frames_per_s": m["summary"]["frames"] / wall,
-            "shard_bytes_per_row": size / rows, "peak_host_mb": peak_kb / 1024}
+            "shard_bytes_per_row": size / rows, "peak_host_mb": peak_kb / 1024,
+            "peak_device_mb": m["summary"].get("device_memory_peak_mb"),
+            "real_time_factor": flights * seconds / wall}
+
+
+def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[dict]:
+    """What the host allows, measured here: pyarrow's Parquet write rate for a table of the shards'
+    schema, OpenCV's PNG encode rate for real 320×240 frames of the default region (one core and
+    all cores), and the device→host copy rate."""
+    import cv2
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from concurrent.futures import ThreadPoolExecutor
+
+    from rfodg_jax.columns import PAPER_COLUMNS, EXTRA_COLUMNS, schema
+
+    rng = np.random.default_rng(0)
+    names = [c for c in PAPER_COLUMNS + EXTRA_COLUMNS if c not in ("image_name", "depth_name")]
+    sch = schema(names)
+    cols = {f.name: (np.arange(n_rows) // 12000 if f.name == "flight_id" else
+                     rng.random(n_rows) > 0.99 if pa.types.is_boolean(f.type) else
+                     rng.standard_normal(n_rows).astype(f.type.to_pandas_dtype())) for f in sch}
+    table = pa.Table.from_pydict(cols, schema=sch)
+    out = []
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        pq.write_table(table, Path(d) / "x.parquet", compression="zstd")
+        wall = time.perf_counter() - t0
+    out.append({"bench": "ceiling", "what": "parquet_write_rows_per_s", "value": n_rows / wall, "columns": len(names)})
+    # real frames: crops of the default region's orthophoto, as textured as the rendered ones
+    img = region.ortho_rgb
+    ys = rng.integers(0, img.shape[0] - 240, n_frames)
+    xs = rng.integers(0, img.shape[1] - 320, n_frames)
+    frames_ = [np.ascontiguousarray(img[y:y + 240, x:x + 320]) for y, x in zip(ys, xs)]
+    enc = lambda f: cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1]  # noqa: E731  the job's default level
+    t0 = time.perf_counter()
+    for f in frames_[:64]:
+        enc(f)
+    one = 64 / (time.perf_counter() - t0)
+    cores = len(os.sched_getaffinity(0))
+    with ThreadPoolExecutor(cores) as pool:
+        t0 = time.perf_counter()
+        list(pool.map(enc, frames_))
+        allc = n_frames / (time.perf_counter() - t0)
+    out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_one_core", "value": one})
+    out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_all_cores", "value": allc, "cores": cores})
+    x = jnp.ones((64, 1024, 1024), jnp.float32)  # 256 MB
+    x.block_until_ready()
+    t0 = time.perf_counter()
+    np.asarray(x)
+    out.append({"bench": "ceiling", "what": "device_to_host_GB_per_s", "value": x.nbytes / 1e9 / (time.perf_counter() - t0)})
+    return out
 
 
 def bench_evaluate(dataset: Path, sift_frames: int) -> dict:
@@ -184,6 +235,7 @@ def main():
     ap.add_argument("--e2e", type=int, nargs="*", default=[], help="flight counts for end-to-end runs to disk")
     ap.add_argument("--e2e-seconds", type=float, default=60.0)
     ap.add_argument("--evaluate", type=Path, nargs="*", default=[], help="datasets to time rfodg-evaluate on")
+    ap.add_argument("--no-ceilings", action="store_true", help="skip the host ceilings (Parquet, PNG, device→host)")
     ap.add_argument("--json", type=Path, default=Path("bench_results") / f"bench-{platform.node()}.json")
     a = ap.parse_args()
 
@@ -210,6 +262,12 @@ def main():
         results.append(r)
         print(f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s {r['frames_per_s']:.3g} frames/s wall {r['wall_s']} s", flush=True)
 
+    ceilings = {} if a.no_ceilings else {r["what"]: r for r in bench_ceilings(region)}
+    results += list(ceilings.values())
+    for r in results:  # the end-to-end figures as a fraction of what the host allows
+        if r["bench"] == "e2e" and ceilings:
+            r["frames_fraction_of_png_ceiling"] = r["frames_per_s"] / ceilings["png_encode_frames_per_s_all_cores"]["value"]
+            r["rows_fraction_of_parquet_ceiling"] = r["rows_per_s"] / ceilings["parquet_write_rows_per_s"]["value"]
     for ds in a.evaluate:
         for k in (0, 4):
             r = bench_evaluate(ds, k)
@@ -220,7 +278,7 @@ def main():
     dev = device_name()
     print(f"\ndevice: {dev}   jax {jax.__version__}   host cores: {len(os.sched_getaffinity(0))}")
     print(f"{'bench':8} {'batch':>7} {'contact':>7} {'steps/s':>10} {'rows/s':>10} {'RTF':>9} {'compile s':>9} {'wall s':>7}")
-    for r in (r for r in results if r["bench"] not in ("render", "evaluate")):
+    for r in (r for r in results if r["bench"] not in ("render", "evaluate", "ceiling")):
         print(f"{r['bench']:8} {r['batch']:>7} {str(r.get('terrain_contact', '-')):>7} {r.get('steps_per_s', float('nan')):>10.3g} "
               f"{r['rows_per_s']:>10.3g} {r.get('real_time_factor', float('nan')):>9.3g} {r.get('compile_s', '-')!s:>9} {r['wall_s']:>7}")
     rr = [r for r in results if r["bench"] == "render"]
@@ -229,6 +287,11 @@ def main():
         for r in rr:
             print(f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['frames_per_s']:>10.3g} "
                   f"{r.get('render_png_frames_per_s', float('nan')):>9.3g} {r.get('png_kb_per_frame', float('nan')):>8.1f} {r['compile_s']:>9}")
+    if ceilings:
+        print("\nhost ceilings: " + ", ".join(f"{k} {v['value']:.3g}" for k, v in ceilings.items()))
+        for r in (r for r in results if "frames_fraction_of_png_ceiling" in r):
+            print(f"  e2e flights={r['batch']}: frames {r['frames_fraction_of_png_ceiling']:.0%} of the PNG ceiling, rows "
+                  f"{r['rows_fraction_of_parquet_ceiling']:.0%} of the Parquet ceiling")
     ev = [r for r in results if r["bench"] == "evaluate"]
     if ev:
         print(f"\n{'evaluate':8} {'flights':>7} {'SIFT/fl':>7} {'flights/s':>9} {'rows/s':>9} {'1000 fl s':>9}")
