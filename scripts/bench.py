@@ -193,11 +193,12 @@ def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[d
         allc = n_frames / (time.perf_counter() - t0)
     out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_one_core", "value": one})
     out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_all_cores", "value": allc, "cores": cores})
-    x = jnp.ones((64, 1024, 1024), jnp.float32)  # 256 MB
-    x.block_until_ready()
-    t0 = time.perf_counter()
-    np.asarray(x)
-    out.append({"bench": "ceiling", "what": "device_to_host_GB_per_s", "value": x.nbytes / 1e9 / (time.perf_counter() - t0)})
+    if jax.default_backend() != "cpu":  # on the CPU the "copy" is a view
+        x = jnp.ones((64, 1024, 1024), jnp.float32)  # 256 MB
+        x.block_until_ready()
+        t0 = time.perf_counter()
+        np.asarray(x)
+        out.append({"bench": "ceiling", "what": "device_to_host_GB_per_s", "value": x.nbytes / 1e9 / (time.perf_counter() - t0)})
     return out
 
 
