@@ -68,11 +68,12 @@ _SPOOL = {name: dt for _, names, dt in _ROW_FIELDS for name in names}
 _INTERNAL = {"ref_x", "ref_y", "ref_z", "gps_x", "gps_y", "imu_k", "gps_k", "baro_k", "lidar_k"}
 
 
-def rows_to_columns(rows: dict) -> dict:
-    """Rollout rows {name: (T, B[, k])} → spool columns {name: (T, B)}."""
+def rows_to_columns(rows: dict, to_host: bool = True) -> dict:
+    """Rollout rows {name: (T, B[, k])} → columns {name: (T, B)}: NumPy on the host (the spool's),
+    or, with ``to_host=False``, views of the device arrays (the in-memory stream's)."""
     out = {}
     for key, names, _ in _ROW_FIELDS:
-        arr = np.asarray(rows[key])
+        arr = np.asarray(rows[key]) if to_host else rows[key]
         if len(names) == 1 and arr.ndim == 2:
             out[names[0]] = arr
         else:
@@ -308,24 +309,23 @@ def flight_durations(s: Settings, trajs, distances_m=None) -> np.ndarray:
     return s.loops * 2 * np.pi / omega
 
 
-def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
-    """Run the job for a composed Hydra config; returns the dataset folder. ``sweep``: the job's
-    record in a Hydra multirun (:mod:`rfodg_jax.sweep`), stored in the manifest."""
-    t_start = time.time()
-    s = Settings.from_cfg(cfg)
-    cfg_dict = OmegaConf.to_container(cfg, resolve=True)
-    fp_input = cfg_dict
-    if s.mission is not None:
-        # the plans' content, not just their paths, makes the dataset: an edited plan is a new dataset
-        files = [Path(f).expanduser() for f in s.mission.files]
-        fp_input = {**cfg_dict, "mission_sha256": [sha256_of(f) if f.is_file() else None for f in files]}
-    fp = mf.fingerprint(fp_input)
-    try:
-        done, replace = inspect_output(s.out_dir, fp, s.overwrite)
-    except _AlreadyComplete:
-        log.info("%s already holds this dataset, complete and checked (sha256): nothing to do", s.out_dir)
-        return s.out_dir
+@dataclasses.dataclass
+class JobPlan:
+    """What the job flies, before anything is simulated: the terrain and every flight's reference."""
 
+    region: terrain.Region
+    hf: object  # Heightfield
+    ids: np.ndarray  # (n,) int64 flight ids
+    trajs: object  # Parametric or WaypointPath batch (NumPy)
+    info: dict  # placement / mission numbers (mean_agl_m, min_agl_m, ...)
+    durations: np.ndarray  # (n,) s
+    records: list  # manifest flight records
+    mission_block: dict | None
+    n_rows: np.ndarray  # (n,) rows per flight
+
+
+def plan_job(s: Settings, cfg: DictConfig) -> JobPlan:
+    """Load the terrain and place (or plan) every flight of the job."""
     region = load_terrain(cfg)
     hf = region.heightfield()
     g = region.grid
@@ -358,6 +358,38 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
                  s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
     n_rows = np.floor(durations * s.row_rate_hz + 1e-6).astype(np.int64) + 1
 
+    return JobPlan(region, hf, ids, trajs, info, durations, records, mission_block, n_rows)
+
+
+def physics_of(s: Settings, hf):
+    """(MJX model over the heightfield, controller parameters) for the job's vehicle."""
+    geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m),
+                                             float(hf.dx_m), float(hf.dy_m))
+    _, model = quadrotor.build_model(s.vehicle, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
+    return model, ctl.make_params(s.vehicle, s.controller)
+
+
+def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
+    """Run the job for a composed Hydra config; returns the dataset folder. ``sweep``: the job's
+    record in a Hydra multirun (:mod:`rfodg_jax.sweep`), stored in the manifest."""
+    t_start = time.time()
+    s = Settings.from_cfg(cfg)
+    cfg_dict = OmegaConf.to_container(cfg, resolve=True)
+    fp_input = cfg_dict
+    if s.mission is not None:
+        # the plans' content, not just their paths, makes the dataset: an edited plan is a new dataset
+        files = [Path(f).expanduser() for f in s.mission.files]
+        fp_input = {**cfg_dict, "mission_sha256": [sha256_of(f) if f.is_file() else None for f in files]}
+    fp = mf.fingerprint(fp_input)
+    try:
+        done, replace = inspect_output(s.out_dir, fp, s.overwrite)
+    except _AlreadyComplete:
+        log.info("%s already holds this dataset, complete and checked (sha256): nothing to do", s.out_dir)
+        return s.out_dir
+
+    job = plan_job(s, cfg)
+    region, hf, ids, trajs, info, durations = job.region, job.hf, job.ids, job.trajs, job.info, job.durations
+    records, mission_block, n_rows = job.records, job.mission_block, job.n_rows
     flight_keys = placement.flight_keys(s.seed, ids)
     looks_rec, looks = stage.draw_appearances(s.render.appearance, flight_keys)
 
@@ -417,13 +449,10 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     terrain.write_region(region, out / "region")
 
     vp = s.vehicle
-    geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m),
-                                             float(hf.dx_m), float(hf.dy_m))
-    _, model = quadrotor.build_model(vp, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
+    model, cp = physics_of(s, hf)
     # One batch spreads over every local device (flights split, terrain and model replicated);
     # the compiled batch is padded to a multiple of the device count.
     mesh = sharding.flight_mesh() if s.shard else None
-    cp = ctl.make_params(vp, s.controller)
     render_stage = writer = None
     if s.rendering:
         planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in n_rows))

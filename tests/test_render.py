@@ -354,3 +354,34 @@ def test_render_off_writes_no_frames_and_no_names(tmp_path, default_region):
     assert not m["sensors"]["camera"]["frames_rendered"] and not (out / "data_recordings").exists()
     t = pq.read_table(out / m["shards"][0]["path"])
     assert t.column("image_name").null_count == t.num_rows and "depth_name" not in t.column_names
+
+
+def test_the_in_memory_stream_yields_what_the_job_writes(rendered):
+    """rfodg_jax.stream flies the job's config without touching disk: its rows equal the written
+    shards bit for bit (same batch size) and its frames the written PNGs (within one level)."""
+    from rfodg_jax.dataset import Dataset
+    from rfodg_jax.stream import stream
+
+    ds = Dataset(rendered)
+    seen = {}
+    for chunk in stream(cfg(*FRAMES)):
+        assert isinstance(chunk.columns["tx"], jax.Array)  # device arrays, not host copies
+        for j, fid in enumerate(chunk.flight_ids):
+            if not chunk.valid[j]:
+                continue
+            a = seen.setdefault(int(fid), {"tx": [], "linear_acc_x": [], "lidar_range": []})
+            n = max(0, min(chunk.columns["tx"].shape[0], int(chunk.n_rows[j]) - chunk.row0))
+            for c in a:
+                a[c].append(np.asarray(chunk.columns[c][:n, j]))
+            for f, r in enumerate(chunk.frame_rows):
+                if r < chunk.n_rows[j]:
+                    png = ds.image(f"data_recordings/flight_{int(fid):06d}/frame_{r // 200:06d}.png")
+                    assert np.abs(np.asarray(chunk.frames[f, j]).astype(int) - png).max() <= 1
+                    if chunk.depth is not None:
+                        d = ds.image(f"data_recordings/flight_{int(fid):06d}/depth_{r // 200:06d}.png")
+                        assert np.abs(np.asarray(chunk.depth[f, j]).astype(int) - d).max() <= 1
+    assert sorted(seen) == ds.flight_ids
+    for fid, a in seen.items():
+        rows = ds.flight_arrays(fid, list(a))
+        for c, parts in a.items():
+            np.testing.assert_array_equal(np.concatenate(parts), rows[c])

@@ -21,7 +21,8 @@ from rfodg_jax.sensors.camera import CameraConfig, frame_rows, image_names
 
 
 @jax.jit
-def _frame_keys(flight_keys, k):
+def frame_keys(flight_keys, k):
+    """Each frame's noise key from its flight's key and its frame number (batched)."""
     return jax.vmap(frame_key)(flight_keys, k)
 
 
@@ -72,7 +73,7 @@ class RenderStage:
         dnames = depth_names(names) if self.rcfg.depth else None
         pos = np.stack([spool.arrays[c][local, rows] for c in ("tx", "ty", "tz")], -1).astype(np.float32)
         quat = np.stack([spool.arrays[c][local, rows] for c in ("qw", "qx", "qy", "qz")], -1).astype(np.float32)
-        keys = _frame_keys(jnp.asarray(np.asarray(flight_keys)[local]), jnp.asarray(rows // every, jnp.int32))
+        keys = frame_keys(jnp.asarray(np.asarray(flight_keys)[local]), jnp.asarray(rows // every, jnp.int32))
         looks_f = jax.tree_util.tree_map(lambda v: v[jnp.asarray(local)], looks)
         n = len(rows)
         C = self.chunk
