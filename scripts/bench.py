@@ -193,6 +193,18 @@ def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[d
         allc = n_frames / (time.perf_counter() - t0)
     out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_one_core", "value": one})
     out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_all_cores", "value": allc, "cores": cores})
+    # the cheaper containers a training pipeline can choose: PNG effort (render.png_compression) and raw arrays
+    for level in (0, 3, 6):
+        with ThreadPoolExecutor(cores) as pool:
+            t0 = time.perf_counter()
+            sizes = list(pool.map(lambda f: cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, level])[1].size, frames_))
+            out.append({"bench": "ceiling", "what": f"png{level}_frames_per_s_all_cores",
+                        "value": n_frames / (time.perf_counter() - t0), "kb_per_frame": float(np.mean(sizes)) / 1024})
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        np.save(Path(d) / "frames.npy", np.stack(frames_))
+        out.append({"bench": "ceiling", "what": "raw_npy_frames_per_s", "value": n_frames / (time.perf_counter() - t0),
+                    "kb_per_frame": 240 * 320 * 3 / 1024})
     if jax.default_backend() != "cpu":  # on the CPU the "copy" is a view
         x = jnp.ones((64, 1024, 1024), jnp.float32)  # 256 MB
         x.block_until_ready()
