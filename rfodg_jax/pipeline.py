@@ -369,6 +369,35 @@ def physics_of(s: Settings, hf):
     return model, ctl.make_params(s.vehicle, s.controller)
 
 
+def batch_slice(b0: int, b1: int, B_dev: int) -> np.ndarray:
+    """Indices of batch [b0, b1) padded to the compiled batch size by repeating its last flight."""
+    return np.r_[b0:b1, np.full(B_dev - (b1 - b0), b1 - 1)]
+
+
+def batch_chunks(s: Settings, model, hf, cp, trajs, flight_keys, b0: int, b1: int, B_dev: int, T: int, mesh=None):
+    """Simulate flights [b0, b1) (padded to B_dev, split over the mesh) for T rows; yields
+    (row0, valid rows, rows {name: (chunk rows, B_dev, ...)} on the device, states after the chunk).
+    Chunk k+1 is dispatched before chunk k is yielded, so the device works while the caller copies."""
+    sl = batch_slice(b0, b1, B_dev)
+    batch_trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs), mesh)
+    batch_keys = sharding.shard_flights(jnp.asarray(flight_keys)[sl], mesh)
+    states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys, wind_cfg=s.wind)
+
+    def dispatch(states, r0):
+        return rollout.simulate_chunk(
+            model, hf, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
+            terrain_contact=s.terrain_contact, sensors_cfg=s.sensors, wind_cfg=s.wind,
+            collision_radius_m=s.vehicle.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
+
+    starts = list(range(0, T, s.chunk_rows))
+    nxt = dispatch(states, starts[0])
+    for k, r0 in enumerate(starts):
+        states, rows = nxt
+        if k + 1 < len(starts):
+            nxt = dispatch(states, starts[k + 1])
+        yield r0, min(s.chunk_rows, T - r0), rows, states
+
+
 def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     """Run the job for a composed Hydra config; returns the dataset folder. ``sweep``: the job's
     record in a Hydra multirun (:mod:`rfodg_jax.sweep`), stored in the manifest."""
@@ -448,7 +477,6 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     write_json_atomic(out / "manifest.json", manifest)
     terrain.write_region(region, out / "region")
 
-    vp = s.vehicle
     model, cp = physics_of(s, hf)
     # One batch spreads over every local device (flights split, terrain and model replicated);
     # the compiled batch is padded to a multiple of the device count.
@@ -480,30 +508,13 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     flights_done = 0
 
     def simulate(b0, b1) -> tuple:
-        """The batch's rows into a spool on disk. Chunk k+1 is dispatched to the device before chunk
-        k is copied to the host, so the device never waits for the copy."""
-        sl = np.r_[b0:b1, np.full(B_dev - (b1 - b0), b1 - 1)]  # pad the last batch: one compiled shape
-        batch_trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs),
-                                             mesh)
-        batch_keys = sharding.shard_flights(jnp.asarray(flight_keys)[sl], mesh)
+        """The batch's rows into a spool on disk."""
         T = int(n_rows[b0:b1].max())
         spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
         try:
-            states = rollout.init_flights(model, cp, s.sensors, batch_trajs, batch_keys, wind_cfg=s.wind)
-            starts = list(range(0, T, s.chunk_rows))
-
-            def dispatch(states, r0):
-                return rollout.simulate_chunk(
-                    model, hf_dev, cp, batch_trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
-                    terrain_contact=s.terrain_contact, sensors_cfg=s.sensors, wind_cfg=s.wind,
-                    collision_radius_m=vp.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
-
-            nxt = dispatch(states, starts[0])
-            for k, r0 in enumerate(starts):
-                states, rows = nxt
-                if k + 1 < len(starts):
-                    nxt = dispatch(states, starts[k + 1])
-                n_valid = min(s.chunk_rows, T - r0)
+            states = None
+            for r0, n_valid, rows, states in batch_chunks(s, model, hf_dev, cp, trajs, flight_keys, b0, b1, B_dev, T,
+                                                          mesh):
                 spool.put(r0, rows_to_columns(rows), n_valid)
                 bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
             return spool, np.asarray(states.crash_time_s)

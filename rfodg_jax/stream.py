@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax import placement, rollout, sharding
-from rfodg_jax.pipeline import Settings, physics_of, plan_job, rows_to_columns
+from rfodg_jax import placement, sharding
+from rfodg_jax.pipeline import Settings, batch_chunks, batch_slice, physics_of, plan_job, rows_to_columns
 from rfodg_jax.render import raymarch, stage, texture
 
 
@@ -59,25 +59,10 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
     B_dev = sharding.round_batch(B, mesh)
     for b0 in range(0, s.num_flights, B):
         b1 = min(b0 + B, s.num_flights)
-        sl = np.r_[b0:b1, np.full(B_dev - (b1 - b0), b1 - 1)]
-        trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), job.trajs), mesh)
+        sl = batch_slice(b0, b1, B_dev)
         keys = sharding.shard_flights(jnp.asarray(keys_all)[sl], mesh)
         T = int(job.n_rows[b0:b1].max())
-        states = rollout.init_flights(model, cp, s.sensors, trajs, keys, wind_cfg=s.wind)
-
-        def dispatch(states, r0):
-            return rollout.simulate_chunk(
-                model, hf, cp, trajs, states, jnp.int32(r0), n_rows=s.chunk_rows, substeps=s.substeps,
-                terrain_contact=s.terrain_contact, sensors_cfg=s.sensors, wind_cfg=s.wind,
-                collision_radius_m=s.vehicle.collision_radius_m, touch_tolerance_m=s.touch_tolerance_m)
-
-        starts = list(range(0, T, s.chunk_rows))
-        nxt = dispatch(states, starts[0])
-        for k, r0 in enumerate(starts):
-            states, rows = nxt
-            if k + 1 < len(starts):
-                nxt = dispatch(states, starts[k + 1])
-            n = min(s.chunk_rows, T - r0)
+        for r0, n, rows, _ in batch_chunks(s, model, hf, cp, job.trajs, keys_all, b0, b1, B_dev, T, mesh):
             cols = {c: v[:n] for c, v in rows_to_columns(rows, to_host=False).items()}
             f_rows = np.arange(-(-r0 // every) * every, r0 + n, every) if render and every else np.zeros(0, np.int64)
             rgb = depth = None
