@@ -59,17 +59,21 @@ def elevation_profile(path, fid: int, prof: dict, m: dict) -> str:
 
 
 def paths_3d(path, paths: dict) -> str:
-    """True tracks (solid) and planned references (dashed) in 3-D."""
-    fig = Figure(figsize=(8, 7))
-    ax = fig.add_subplot(projection="3d")
-    for fid, (track, ref) in paths.items():
-        line, = ax.plot(track[:, 0], track[:, 1], track[:, 2], lw=1.2, label=f"flight {fid}")
-        ax.plot(ref[:, 0], ref[:, 1], ref[:, 2], lw=0.8, ls="--", color=line.get_color())
-    ax.set_xlabel("x (east), m")
-    ax.set_ylabel("y (north), m")
-    ax.set_zlabel("z, m AMSL")
-    ax.set_title("flown path (solid) and planned reference (dashed)")
-    ax.legend(fontsize=8)
+    """Each flight's true track (solid) and planned reference (dashed) in 3-D, one panel per flight
+    (flights lie kilometres apart, so a shared box would shrink each to a dot)."""
+    n = len(paths)
+    fig = Figure(figsize=(5.2 * n, 5.0))
+    for k, (fid, (track, ref)) in enumerate(sorted(paths.items())):
+        ax = fig.add_subplot(1, n, k + 1, projection="3d")
+        ax.plot(track[:, 0], track[:, 1], track[:, 2], lw=1.2, label="flown")
+        ax.plot(ref[:, 0], ref[:, 1], ref[:, 2], lw=0.8, ls="--", color="k", label="planned")
+        ax.set_xlabel("x (east), m", fontsize=8)
+        ax.set_ylabel("y (north), m", fontsize=8)
+        ax.set_zlabel("z, m AMSL", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.set_title(f"flight {fid}", fontsize=10)
+        if k == 0:
+            ax.legend(fontsize=8)
     return _save(fig, Path(path))
 
 
