@@ -17,9 +17,10 @@ from rfodg_jax.dataset import Dataset, DatasetError
 from rfodg_jax.evaluate import image_to_map, reference
 from rfodg_jax.evaluate.cli import main as evaluate_main
 from rfodg_jax.evaluate.config import EvalConfig
-from rfodg_jax.evaluate.geometry import mount, rotations, world_heightfield
+from rfodg_jax.evaluate.geometry import world_heightfield
 from rfodg_jax.evaluate.run import evaluate
 from rfodg_jax.export.kml import KML_NS
+from rfodg_jax.poses import mount, rotations
 from rfodg_jax.errors import ConfigError
 
 FAST = {"sift": {"frames_per_flight": 0}, "plots": {"enabled": False}, "progress": False}
@@ -174,7 +175,7 @@ def test_a_known_frame_offset_is_recovered(rendered):
     ortho = image_to_map.MapImage.open(ds.root / "region" / "ortho.tif")
     a = ds.flight_arrays(ds.flight_ids[0])
     r = int(np.flatnonzero([v is not None for v in a["image_name"]])[1])
-    R = rotations({k: a[k][r:r + 1] for k in ("qw", "qx", "qy", "qz")})[0]
+    R = rotations(a, [r])[0]
     R_c, t_c = mount(man, "camera")
     ci = man["sensors"]["camera"]["camera_info"]
     o = np.array([a["tx"][r], a["ty"][r], a["tz"][r]]) + R @ t_c

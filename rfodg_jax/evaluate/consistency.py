@@ -17,7 +17,8 @@ import math
 import numpy as np
 
 from rfodg_jax.dataset import sample_rows
-from rfodg_jax.evaluate.geometry import cast, mount, rotations
+from rfodg_jax.evaluate.geometry import cast
+from rfodg_jax.poses import mount, rotations
 
 SENSOR_STAMPS = ("imu", "gps", "baro", "lidar")
 

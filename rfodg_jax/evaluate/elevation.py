@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from rfodg_jax.dataset import sample_rows
-from rfodg_jax.evaluate.geometry import rotations
+from rfodg_jax.poses import rotations
 from rfodg_jax.evaluate.raster import sample_bilinear
 
 
@@ -46,7 +46,7 @@ def profiles(a: dict, lidar_mount, world_frame, dem_path, dem_crs=None) -> dict:
     ``dem_crs`` None samples the DEM by WGS84 (any source CRS), or names the CRS the world
     coordinates are already in (a world-frame DEM)."""
     rows = lidar_rows(a)
-    R = rotations({k: a[k][rows] for k in ("qw", "qx", "qy", "qz")})
+    R = rotations(a, rows)
     R_l, t_l = lidar_mount
     beam_w = R @ (R_l @ np.array([0.0, 0.0, -1.0]))  # (n, 3)
     lever_w = R @ t_l

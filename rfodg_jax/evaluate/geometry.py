@@ -1,6 +1,5 @@
-"""Poses and rays for the checks: body→world rotations from the quaternion columns, sensor mounts
-from the manifest's ``T_base_sensor``, and rays cast onto the dataset's own world-frame DEM
-(``region/dem.tif``, the surface the engine flew and rendered)."""
+"""Rays for the checks, cast onto the dataset's own world-frame DEM (``region/dem.tif``, the
+surface the engine flew and rendered). Row poses and sensor mounts come from :mod:`rfodg_jax.poses`."""
 
 from __future__ import annotations
 
@@ -12,21 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import rasterio
 
-from rfodg_jax.controller import quat_to_rot
 from rfodg_jax.heightfield import Heightfield, make_heightfield, ray_cast
-
-
-def rotations(a: dict) -> np.ndarray:
-    """(n, 3, 3) body→world rotation of each row from its ground-truth quaternion columns."""
-    q = np.stack([a["qw"], a["qx"], a["qy"], a["qz"]]).astype(np.float64)
-    q /= np.linalg.norm(q, axis=0, keepdims=True)
-    return np.moveaxis(np.asarray(quat_to_rot(q)), -1, 0)
-
-
-def mount(manifest: dict, sensor: str) -> tuple[np.ndarray, np.ndarray]:
-    """(R_base_sensor (3, 3), t_base_sensor (3,) m) from the manifest."""
-    T = np.asarray(manifest["sensors"][sensor]["T_base_sensor"], np.float64).reshape(4, 4)
-    return T[:3, :3], T[:3, 3]
 
 
 def world_heightfield(dem_tif) -> Heightfield:

@@ -16,10 +16,11 @@ from tqdm.auto import tqdm
 from rfodg_jax.dataset import Dataset, DatasetError
 from rfodg_jax.evaluate import consistency, elevation, image_to_map, reference
 from rfodg_jax.evaluate.config import EvalConfig
-from rfodg_jax.evaluate.geometry import mount, rotations, world_heightfield
+from rfodg_jax.evaluate.geometry import world_heightfield
 from rfodg_jax.evaluate.raster import RasterError
 from rfodg_jax.export.kml import kml_name, track_kml, write_kml
 from rfodg_jax.geo import WorldFrame
+from rfodg_jax.poses import mount, rotations
 from rfodg_jax.manifest import engine_info
 from rfodg_jax.writer import write_json_atomic
 
@@ -59,7 +60,7 @@ def _register_frames(pool, ds, a, rows, man, hf, ortho, cfg, keep):
     releases the GIL); returns their futures in frame order."""
     ci = man["sensors"]["camera"]["camera_info"]
     R_c, t_c = mount(man, "camera")
-    R = rotations({k: a[k][rows] for k in ("qw", "qx", "qy", "qz")})
+    R = rotations(a, rows)
 
     def one(j, r):
         name = a["image_name"][r]

@@ -21,16 +21,14 @@ import math
 import shutil
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-from rfodg_jax.controller import quat_to_rot
 from rfodg_jax.dataset import Dataset, DatasetError, sample_rows
+from rfodg_jax.poses import rotations
 from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
 
 TYPESTORE = Stores.ROS2_HUMBLE
@@ -166,7 +164,7 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
                                     T["geometry_msgs/msg/Twist"])
         qw, qx, qy, qz = a["qw"], a["qx"], a["qy"], a["qz"]
         # Odometry's twist is in the child frame (base_link): Rᵀ v for every row at once.
-        R = np.asarray(jax.vmap(quat_to_rot)(jnp.asarray(np.stack([qw, qx, qy, qz], -1))), np.float64)
+        R = rotations(a)
         v_body = np.einsum("nij,ni->nj", R, np.stack([a["vel_x"], a["vel_y"], a["vel_z"]], -1).astype(np.float64))
         for i in range(len(t)):
             q = Quat(x=float(qx[i]), y=float(qy[i]), z=float(qz[i]), w=float(qw[i]))
