@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 log = logging.getLogger("rfodg_jax")
@@ -40,9 +40,7 @@ def main(cfg: DictConfig) -> None:
             from rfodg_jax.evaluate.cli import run_and_report
             from rfodg_jax.evaluate.config import EvalConfig
 
-            c = OmegaConf.to_container(ev, resolve=True)
-            c.pop("after_generate", None)
-            status = run_and_report(out, EvalConfig.from_cfg(OmegaConf.create(c)))
+            status = run_and_report(out, EvalConfig.from_cfg(ev))
             if status:
                 sys.exit(status)
     except RfodgError as e:

@@ -27,6 +27,12 @@ def sample_rows(stamp: np.ndarray) -> np.ndarray:
     return np.flatnonzero((s >= 0) & np.r_[True, s[1:] != s[:-1]])
 
 
+def named_rows(names: np.ndarray) -> np.ndarray:
+    """Rows whose name column (``image_name``, ``depth_name``: object array, None where empty)
+    names a file."""
+    return np.flatnonzero(np.not_equal(names, None))
+
+
 class DatasetError(RfodgError):
     """A folder that is not a complete, readable rfodg-jax dataset."""
 
@@ -78,14 +84,13 @@ class Dataset:
         except (OSError, pa.ArrowInvalid) as e:
             raise DatasetError(f"shard {path} is not a readable Parquet file: {e}") from None
         names = sch.names
-        head = names[:len(PAPER_COLUMNS)]
-        if head != PAPER_COLUMNS:
-            bad = next(i for i, (a, b) in enumerate(zip(head + [None] * len(PAPER_COLUMNS), PAPER_COLUMNS)) if a != b)
-            missing = [c for c in PAPER_COLUMNS if c not in names]
-            raise DatasetError(
-                f"shard {path} breaks the column schema: "
-                + (f"missing the paper's column(s) {missing}" if missing else
-                   f"column {bad} is {head[bad]!r} where the paper's order has {PAPER_COLUMNS[bad]!r}"))
+        missing = [c for c in PAPER_COLUMNS if c not in names]
+        if missing:
+            raise DatasetError(f"shard {path} breaks the column schema: missing the paper's column(s) {missing}")
+        bad = next((i for i, (a, b) in enumerate(zip(names, PAPER_COLUMNS)) if a != b), None)
+        if bad is not None:
+            raise DatasetError(f"shard {path} breaks the column schema: column {bad} is {names[bad]!r} where the "
+                               f"paper's order has {PAPER_COLUMNS[bad]!r}")
         missing = [c for c in REQUIRED_EXTRA if c not in names]
         if missing:
             raise DatasetError(f"shard {path} breaks the column schema: missing column(s) {missing}")

@@ -34,9 +34,7 @@ def _unit_arc_length(k: float) -> np.ndarray:
     return np.r_[0.0, np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(_TH))]
 
 
-_ARC = {CIRCLE: _TH.copy(), LEMNISCATE: _unit_arc_length(2.0)}
-# Loop length / r: 2π for the circle, ≈ 9.43 for the lemniscate.
-LOOP_LENGTH_PER_RADIUS = {k: float(v[-1]) for k, v in _ARC.items()}
+_ARC = {CIRCLE: _TH.copy(), LEMNISCATE: _unit_arc_length(2.0)}  # a loop is 2π r (circle), ≈ 9.43 r (lemniscate)
 
 
 def phase_for_length(kind: int, length_per_radius) -> np.ndarray:

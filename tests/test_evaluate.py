@@ -13,7 +13,7 @@ import pytest
 import rasterio
 from conftest import TINY, cfg
 
-from rfodg_jax.dataset import Dataset, DatasetError
+from rfodg_jax.dataset import Dataset, DatasetError, named_rows
 from rfodg_jax.evaluate import image_to_map, reference
 from rfodg_jax.evaluate.cli import main as evaluate_main
 from rfodg_jax.evaluate.config import EvalConfig
@@ -174,7 +174,7 @@ def test_a_known_frame_offset_is_recovered(rendered):
     hf = world_heightfield(ds.root / "region" / "dem.tif")
     ortho = image_to_map.MapImage.open(ds.root / "region" / "ortho.tif")
     a = ds.flight_arrays(ds.flight_ids[0])
-    r = int(np.flatnonzero([v is not None for v in a["image_name"]])[1])
+    r = int(named_rows(a["image_name"])[1])
     R = rotations(a, [r])[0]
     R_c, t_c = mount(man, "camera")
     ci = man["sensors"]["camera"]["camera_info"]

@@ -16,9 +16,10 @@ import math
 
 import numpy as np
 
-from rfodg_jax.dataset import sample_rows
+from rfodg_jax.dataset import named_rows, sample_rows
 from rfodg_jax.evaluate.geometry import cast
-from rfodg_jax.poses import mount, rotations
+from rfodg_jax.evaluate.elevation import lidar_rows
+from rfodg_jax.poses import mount, sensor_poses
 
 SENSOR_STAMPS = ("imu", "gps", "baro", "lidar")
 
@@ -66,7 +67,7 @@ def _first_diff(x, rows, gap):
     return (x[1:] - x[:-1])[ok]
 
 
-def flight_partials(a: dict, manifest: dict, hf, world_frame, dataset_root) -> dict:
+def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
     """The per-flight sums and findings the checks pool. ``a``: the flight's NumPy columns."""
     rate = float(manifest["rows"]["rate_hz"])
     sens = manifest["sensors"]
@@ -98,7 +99,7 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame, dataset_root) -> d
     img = a.get("image_name")
     p["frames"] = []
     if img is not None:
-        rows = np.flatnonzero(np.array([v is not None for v in img]))
+        rows = named_rows(img)
         every = int(cam.get("every_n_rows") or 0)
         if every and np.any(rows % every):
             prob.append(("camera_rows", "frames on rows that are not multiples of camera.every_n_rows"))
@@ -137,12 +138,10 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame, dataset_root) -> d
                           "bias": Moments().add(np.nanmean(res, axis=0) if len(res) else []),
                           "duration_s": len(irows) / float(sens["imu"]["rate_hz"])}
     # --- GPS against the antenna's true position
-    R = rotations(a)
-    _, t_gps = mount(manifest, "gps")
     grows = sample_rows(a["gps_stamp"])
     grows = grows[alive[grows] & np.isfinite(a["latitude"][grows])]
     ex, ey = world_frame.from_wgs84(a["longitude"][grows], a["latitude"][grows])
-    ant = np.stack([a["tx"][grows], a["ty"][grows], a["tz"][grows]], 1) + R[grows] @ t_gps
+    ant, _ = sensor_poses(a, manifest, "gps", grows)
     res_h = np.stack([ex - ant[:, 0], ey - ant[:, 1]], 1)
     res_v = a["gps_altitude"][grows] - ant[:, 2]
     gap = int(round(rate / float(sens["gps"]["rate_hz"])))
@@ -158,12 +157,9 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame, dataset_root) -> d
                                         / math.sqrt(2))}
     # --- LiDAR against a ray cast on the world DEM from the true pose
     lid = sens["lidar"]
-    R_l, t_l = mount(manifest, "lidar")
-    lrows = sample_rows(a["lidar_stamp"])
-    lrows = lrows[alive[lrows]]
-    o = np.stack([a["tx"][lrows], a["ty"][lrows], a["tz"][lrows]], 1) + R[lrows] @ t_l
-    d = R[lrows] @ (R_l @ np.array([0.0, 0.0, -1.0]))
-    true_r = cast(hf, o, d, float(lid["max_range_m"]) + 20.0, n_steps=512)
+    lrows = lidar_rows(a)
+    o, R_wl = sensor_poses(a, manifest, "lidar", lrows)
+    true_r = cast(hf, o, -R_wl[:, :, 2], float(lid["max_range_m"]) + 20.0, n_steps=512)  # beam along −z
     meas_r = a["lidar_range"][lrows].astype(np.float64)
     in_range = np.isfinite(true_r) & (true_r >= float(lid["min_range_m"])) & (true_r <= float(lid["max_range_m"]))
     sig = float(lid["range_noise_sigma_m"]) if lid.get("noise", True) else 0.0

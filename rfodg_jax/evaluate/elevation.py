@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from rfodg_jax.dataset import sample_rows
-from rfodg_jax.poses import rotations
+from rfodg_jax.poses import sensor_poses
 from rfodg_jax.evaluate.raster import sample_bilinear
 
 
@@ -38,31 +38,29 @@ def lidar_rows(a: dict) -> np.ndarray:
     return rows[~a["crashed"][rows].astype(bool)]
 
 
-def profiles(a: dict, lidar_mount, world_frame, dem_path, dem_crs=None) -> dict:
+def profiles(a: dict, manifest: dict, world_frame, dem_path, dem_in_world: bool = False) -> dict:
     """Both profiles of one flight (NumPy columns ``a``) against the DEM at ``dem_path``.
 
-    ``lidar_mount`` is (R_base_lidar, t_base_lidar); ``world_frame`` a
-    :class:`rfodg_jax.geo.WorldFrame` (world x, y → WGS84 for the measured terrain point);
-    ``dem_crs`` None samples the DEM by WGS84 (any source CRS), or names the CRS the world
-    coordinates are already in (a world-frame DEM)."""
+    ``world_frame`` is a :class:`rfodg_jax.geo.WorldFrame` (world x, y → WGS84 for the measured
+    terrain point). The DEM is sampled by WGS84 position (any source CRS), or, with
+    ``dem_in_world``, by world coordinates (a DEM in the world frame, such as region/dem.tif)."""
     rows = lidar_rows(a)
-    R = rotations(a, rows)
-    R_l, t_l = lidar_mount
-    beam_w = R @ (R_l @ np.array([0.0, 0.0, -1.0]))  # (n, 3)
-    lever_w = R @ t_l
+    origin, R_wl = sensor_poses(a, manifest, "lidar", rows)
+    beam_w = -R_wl[:, :, 2]  # along lidar_link's −z
     r = a["lidar_range"][rows].astype(np.float64)
-    x = a["tx"][rows] + lever_w[:, 0] + r * beam_w[:, 0]
-    y = a["ty"][rows] + lever_w[:, 1] + r * beam_w[:, 1]
-    z_meas = a["AMSL"][rows] + lever_w[:, 2] + r * beam_w[:, 2]
     hit = np.isfinite(r)
-    xh, yh = np.where(hit, x, a["tx"][rows]), np.where(hit, y, a["ty"][rows])
-    if dem_crs is None:
-        lon, lat = world_frame.to_wgs84(xh, yh)
-        dem_hit = sample_bilinear(dem_path, lon, lat, crs="EPSG:4326")
-        dem_under = sample_bilinear(dem_path, a["gt_longitude"][rows], a["gt_latitude"][rows], crs="EPSG:4326")
+    rh = np.where(hit, r, 0.0)
+    x, y = origin[:, 0] + rh * beam_w[:, 0], origin[:, 1] + rh * beam_w[:, 1]
+    # the barometric altitude in place of the true one, the lever arm and the beam as flown
+    z_meas = a["AMSL"][rows] + (origin[:, 2] - a["tz"][rows]) + r * beam_w[:, 2]
+    n = len(rows)
+    if dem_in_world:
+        dem = sample_bilinear(dem_path, np.r_[x, a["tx"][rows]], np.r_[y, a["ty"][rows]])
     else:
-        dem_hit = sample_bilinear(dem_path, xh, yh)
-        dem_under = sample_bilinear(dem_path, a["tx"][rows], a["ty"][rows])
+        lon, lat = world_frame.to_wgs84(x, y)
+        dem = sample_bilinear(dem_path, np.r_[lon, a["gt_longitude"][rows]], np.r_[lat, a["gt_latitude"][rows]],
+                              crs="EPSG:4326")
+    dem_hit, dem_under = dem[:n], dem[n:]
     dem_hit = np.where(hit, dem_hit, np.nan)
     track = np.stack([a["tx"][rows], a["ty"][rows]], axis=1).astype(np.float64)
     dist_km = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(track, axis=0), axis=1))] / 1000.0

@@ -13,14 +13,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from rfodg_jax.dataset import Dataset, DatasetError
+from rfodg_jax.dataset import Dataset, DatasetError, named_rows
 from rfodg_jax.evaluate import consistency, elevation, image_to_map, reference
 from rfodg_jax.evaluate.config import EvalConfig
 from rfodg_jax.evaluate.geometry import world_heightfield
 from rfodg_jax.evaluate.raster import RasterError
 from rfodg_jax.export.kml import kml_name, track_kml, write_kml
 from rfodg_jax.geo import WorldFrame
-from rfodg_jax.poses import mount, rotations
+from rfodg_jax.poses import sensor_poses
 from rfodg_jax.manifest import engine_info
 from rfodg_jax.writer import write_json_atomic
 
@@ -30,18 +30,17 @@ PAPER = {"elevation_rmse_m": [13.59, 19.50], "sift_precision": [0.70, 0.90], "si
 
 
 def _dem_for(ds: Dataset, cfg: EvalConfig):
-    """(path, crs for world coordinates or None for WGS84 sampling, note) of the DEM the
-    elevation check compares against."""
+    """(path, whether it is in the world frame, note) of the DEM the elevation check compares against."""
     if cfg.dem:
         p = Path(cfg.dem).expanduser()
         if not p.is_file():
             raise DatasetError(f"evaluate.dem: {p} is not a file")
-        return p, None, f"{p} (given)"
+        return p, False, f"{p} (given)"
     src = ds.manifest["region"].get("source_dem")
     if src and Path(src).is_file():
-        return Path(src), None, f"{src} (the source DEM, sampled with rasterio)"
+        return Path(src), False, f"{src} (the source DEM, sampled with rasterio)"
     world = ds.root / ds.manifest["region"]["dem"]
-    return world, "world", (f"{world} — the source DEM {src} is not on this machine, so the check uses the dataset's "
+    return world, True, (f"{world} — the source DEM {src} is not on this machine, so the check uses the dataset's "
                             "own world-frame DEM and tests only the sensors, not the reprojection")
 
 
@@ -49,7 +48,7 @@ def _frame_rows(a, k: int) -> np.ndarray:
     img = a.get("image_name")
     if img is None or k == 0:
         return np.zeros(0, np.int64)
-    rows = np.flatnonzero(np.array([v is not None for v in img]))
+    rows = named_rows(img)
     if len(rows) <= k:
         return rows
     return rows[np.unique(np.round(np.linspace(0, len(rows) - 1, k)).astype(int))]
@@ -59,8 +58,7 @@ def _register_frames(pool, ds, a, rows, man, hf, ortho, cfg, keep):
     """Submit the registrations of one flight's sampled frames to ``pool`` (OpenCV's SIFT
     releases the GIL); returns their futures in frame order."""
     ci = man["sensors"]["camera"]["camera_info"]
-    R_c, t_c = mount(man, "camera")
-    R = rotations(a, rows)
+    origins, R_wo = sensor_poses(a, man, "camera", rows)
 
     def one(j, r):
         name = a["image_name"][r]
@@ -68,8 +66,7 @@ def _register_frames(pool, ds, a, rows, man, hf, ortho, cfg, keep):
             frame = ds.image(name)
         except DatasetError:  # reported by the frames_present check, which names the file
             return {"registered": False, "reason": "frame file missing", "image_name": name, "t_s": float(a["timestamp"][r])}
-        p = np.array([a["tx"][r], a["ty"][r], a["tz"][r]], np.float64)
-        res = image_to_map.register(frame, ci["K"], ci["D"], p + R[j] @ t_c, R[j] @ R_c, hf, ortho, cfg.sift,
+        res = image_to_map.register(frame, ci["K"], ci["D"], origins[j], R_wo[j], hf, ortho, cfg.sift,
                                     keep_matches=keep)
         return {**res, "image_name": name, "t_s": float(a["timestamp"][r])}
 
@@ -101,7 +98,7 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
     if not dem_tif.is_file():
         raise DatasetError(f"{ds.root}: the region DEM {dem_tif} is missing")
     hf = world_heightfield(dem_tif)
-    dem_path, dem_crs, dem_note = _dem_for(ds, cfg)
+    dem_path, dem_in_world, dem_note = _dem_for(ds, cfg)
     cam = man["sensors"].get("camera", {})
     sift_on = cfg.sift_frames_per_flight > 0 and bool(cam.get("frames_rendered"))
     ortho = None
@@ -114,7 +111,6 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
     ids = ds.flight_ids
     profile_ids = set(ids[:cfg.profile_plots]) if cfg.plots else set()
     path_ids = set(ids[:cfg.path_plots]) if cfg.plots else set()
-    lidar_mount = mount(man, "lidar")
 
     flights, parts, profiles, paths, overview, draws = [], [], {}, {}, {}, []
     bar = tqdm(total=len(ids), unit="flight", desc="evaluate", disable=not cfg.progress, dynamic_ncols=True)
@@ -136,11 +132,11 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
             write_kml(track_kml(f"{ds.root.name} flight {fid}", a, ds.row_rate_hz, cfg.kml_every_s),
                       out / "kml" / kml_name(fid))
             try:
-                prof = elevation.profiles(a, lidar_mount, frame, dem_path, dem_crs)
+                prof = elevation.profiles(a, man, frame, dem_path, dem_in_world)
             except RasterError as e:
                 raise DatasetError(str(e)) from None
             el = elevation.flight_metrics(prof)
-            parts.append((fid, consistency.flight_partials(a, man, hf, frame, ds.root)))
+            parts.append((fid, consistency.flight_partials(a, man, hf, frame)))
             regs = [f.result() for f in futures]
             for r in regs:
                 d = r.pop("_draw", None)

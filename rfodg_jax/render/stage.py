@@ -47,7 +47,7 @@ class RenderStage:
         self.chunk, self.vmap = chunk_frames, vmap_frames
         # Frames side by side (vmap) split over the devices like flights; a lax.map over frames
         # (vmap_frames < chunk, the CPU's choice) stays on one device.
-        self.mesh = mesh if mesh is not None and vmap_frames == chunk_frames and chunk_frames % mesh.devices.size == 0 else None
+        self.mesh = mesh if vmap_frames == chunk_frames and chunk_frames % sharding.device_count(mesh) == 0 else None
         self.scene, self.cam = sharding.replicate((scene, cam), self.mesh)
 
     def plan(self, spool, n_local: int, n_rows) -> dict:
