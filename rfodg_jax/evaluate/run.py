@@ -142,17 +142,14 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
                 d = r.pop("_draw", None)
                 if d is not None and len(draws) < cfg.sift_figures:
                     draws.append((fid, r, d))
-            ok = [r for r in regs if r["registered"]]
-            err = np.array([r["error_xy_m"] for r in ok]) if ok else np.zeros((0, 2))
+            ok, rx, ry = _registered(regs)
             flights.append({
                 "flight_id": fid, "type": rec.get("type"), "crashed": bool(rec.get("crashed")),
                 "kml": f"kml/{kml_name(fid)}", "alignment": al, "elevation": el,
                 "image_to_map": {
                     "frames": len(regs), "registered": len(ok),
                     "precision": float(np.mean([r["precision"] for r in ok])) if ok else None,
-                    "rmse_x_m": float(np.sqrt(np.mean(err[:, 0] ** 2))) if ok else None,
-                    "rmse_y_m": float(np.sqrt(np.mean(err[:, 1] ** 2))) if ok else None,
-                    "frames_detail": regs},
+                    "rmse_x_m": rx, "rmse_y_m": ry, "frames_detail": regs},
             })
             stride = max(1, len(a["tx"]) // 2000)
             overview[fid] = (a["tx"][::stride].copy(), a["ty"][::stride].copy(), bool(rec.get("crashed")))
@@ -170,8 +167,7 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
     failed = [c.name for c in checks if not c.passed]
 
     all_regs = [r for f in flights for r in f["image_to_map"]["frames_detail"]]
-    ok = [r for r in all_regs if r["registered"]]
-    err = np.array([r["error_xy_m"] for r in ok]) if ok else np.zeros((0, 2))
+    ok, rx, ry = _registered(all_regs)
     metrics = {
         "dataset": str(ds.root), "evaluated_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "evaluator": engine_info(), "dataset_engine": man.get("engine"), "fingerprint": man.get("fingerprint"),
@@ -194,9 +190,7 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
                 "frames": len(all_regs), "registered": len(ok),
                 "registration_rate": len(ok) / len(all_regs) if all_regs else None,
                 "precision": _agg([r["precision"] for r in ok]),
-                "rmse_x_m": float(np.sqrt(np.mean(err[:, 0] ** 2))) if ok else None,
-                "rmse_y_m": float(np.sqrt(np.mean(err[:, 1] ** 2))) if ok else None,
-                "failures": _failure_reasons(all_regs),
+                "rmse_x_m": rx, "rmse_y_m": ry, "failures": _failure_reasons(all_regs),
             } if sift_on else None,
         },
         "checks": [c.as_dict() for c in checks],
@@ -215,6 +209,15 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
 
     report.write_report(out / "report.md", metrics)
     return {"out": out, "metrics": metrics, "failed": failed}
+
+
+def _registered(regs) -> tuple:
+    """(the registered frames, RMSE X, RMSE Y of their geolocation errors, m; None without any)."""
+    ok = [r for r in regs if r["registered"]]
+    if not ok:
+        return ok, None, None
+    err = np.array([r["error_xy_m"] for r in ok])
+    return ok, float(np.sqrt(np.mean(err[:, 0] ** 2))), float(np.sqrt(np.mean(err[:, 1] ** 2)))
 
 
 def _failure_reasons(regs) -> dict:
