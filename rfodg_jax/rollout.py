@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from rfodg_jax._mjx import mjx
 
 from rfodg_jax.controller import ControllerParams, control, desired_attitude, feedforward_force, quat_to_rot, rot_to_quat
+from rfodg_jax import rigid_body
 from rfodg_jax.heightfield import Heightfield, height_at
 from rfodg_jax.pytree import pytree_dataclass
 from rfodg_jax.sensors import suite
@@ -28,9 +29,22 @@ from rfodg_jax.trajectories import reference
 from rfodg_jax.wind import WindConfig
 
 
+def _engine_timestep_s(model):
+    return model.timestep_s if isinstance(model, rigid_body.RigidBodyModel) else model.opt.timestep
+
+
+def _engine_make_data(model):
+    return rigid_body.make_data(model) if isinstance(model, rigid_body.RigidBodyModel) else mjx.make_data(model)
+
+
+def _engine_step(model, d):
+    """One physics step: MJX, or the closed-form rigid body (physics.engine=rigid_body)."""
+    return rigid_body.step(model, d) if isinstance(model, rigid_body.RigidBodyModel) else mjx.step(model, d)
+
+
 @pytree_dataclass
 class FlightState:
-    data: mjx.Data
+    data: mjx.Data | rigid_body.RigidBodyData
     crashed: jnp.ndarray  # bool
     crash_time_s: jnp.ndarray  # float32, NaN until the first touch
     sensors: suite.SuiteState
@@ -43,7 +57,7 @@ def init_flight(model: mjx.Model, cp: ControllerParams, sensors_cfg: suite.Suite
     reference, motors already at their feed-forward thrusts (no start-up transient)."""
     ref = reference(traj, jnp.float32(0.0))
     Rd, Wd = desired_attitude(cp, ref, feedforward_force(cp, ref))
-    d = mjx.make_data(model)
+    d = _engine_make_data(model)
     qpos = d.qpos.at[0:3].set(ref.p_m).at[3:7].set(rot_to_quat(Rd))
     qvel = d.qvel.at[0:3].set(ref.v_mps).at[3:6].set(Wd)
     u0 = control(cp, ref, ref.p_m, rot_to_quat(Rd), ref.v_mps, Wd)
@@ -77,7 +91,7 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite
 
     Returns (state at t + dt, the row of quantities at t: truth at t and every sensor's latest
     sample with a stamp ≤ t)."""
-    dt = model.opt.timestep
+    dt = _engine_timestep_s(model)
     t = step_index.astype(jnp.float32) * dt
     d = state.data
     ref = reference(traj, t)
@@ -89,7 +103,7 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite
                                            height_at(hf, d.qpos[0], d.qpos[1]))
         force = jnp.where(state.crashed, 0.0, wind_mod.drag_force_w(wind_cfg, d.qvel[0:3], wind_w))
         d = d.replace(xfrc_applied=d.xfrc_applied.at[1, 0:3].set(force))
-    new = mjx.step(model, d.replace(ctrl=u))
+    new = _engine_step(model, d.replace(ctrl=u))
     qacc = new.qacc  # accelerations at t, from the forward dynamics the step integrated
     if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
         new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos),

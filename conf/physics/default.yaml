@@ -1,4 +1,5 @@
-rate_hz: 200.0          # MJX step rate (Euler)
+engine: mjx             # mjx: MuJoCo MJX; rigid_body: the same vehicle's dynamics in closed form (README: Performance)
+rate_hz: 200.0          # physics step rate (Euler)
 terrain_contact: false  # true: MJX sphere-heightfield contact (≈5× slower on CPU); false: crash check by height query
 touch_tolerance_m: null # crashed when the collision sphere is this close to h(x, y); null: 0 m, or 0.05 m with contact
 batch_size: 1024        # flights simulated at once (vmap); rounded to whole shards
