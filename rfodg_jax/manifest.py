@@ -14,7 +14,7 @@ from rfodg_jax.trajectories import KIND_NAMES
 
 FORMAT_VERSION = "1.0"
 # Settings that say where and how a dataset is written, not what it contains.
-_NOT_CONTENT = {"output": {"dir", "overwrite", "progress", "sweep_flight_id_stride"}}
+_NOT_CONTENT = {"output": {"dir", "overwrite", "progress", "sweep_flight_id_stride", "shard_workers"}}
 _NOT_CONTENT_GROUPS = {"evaluate"}  # how a dataset is evaluated afterwards
 
 

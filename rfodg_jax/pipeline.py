@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from rfodg_jax import controller as ctl
 from rfodg_jax import manifest as mf
-from rfodg_jax import default_region, placement, quadrotor, rollout, sharding, terrain
+from rfodg_jax import default_region, placement, quadrotor, rigid_body, rollout, sharding, terrain
 from rfodg_jax.config_values import read_range
 from rfodg_jax.errors import ConfigError, OutputError
 from rfodg_jax.missions.flights import MissionConfig, plan_flights
@@ -107,11 +107,13 @@ class Settings:
     overwrite: bool
     progress: bool
     compression: str
+    shard_workers: int
     sensors: suite.SuiteConfig
     render: raymarch.RenderConfig
     vmap_frames: int | None
     wind: WindConfig
     shard: bool = True  # spread each batch over all local devices (physics.shard)
+    engine: str = "mjx"  # physics.engine: "mjx" or "rigid_body" (rfodg_jax.rigid_body)
 
     @property
     def rendering(self) -> bool:
@@ -172,6 +174,15 @@ class Settings:
         touch_tol = float(touch_tol)
         if not (math.isfinite(touch_tol) and touch_tol >= 0):
             raise ConfigError(f"physics.touch_tolerance_m must be ≥ 0, got {touch_tol}")
+        shard_workers = out.get("shard_workers", 0)
+        shard_workers = (pos_int(shard_workers, "output.shard_workers") if shard_workers
+                         else max(1, min(8, (os.cpu_count() or 1) // 4)))
+        engine = str(ph.get("engine", "mjx"))
+        if engine not in ENGINES:
+            raise ConfigError(f"physics.engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        if engine == "rigid_body" and bool(ph.terrain_contact):
+            raise ConfigError("physics.engine=rigid_body has no terrain contact (it is MJX's); set "
+                              "physics.terrain_contact=false (the height-query crash check) or physics.engine=mjx")
         seed = cfg.seed
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise ConfigError(f"seed must be an integer, got {seed!r}")
@@ -191,10 +202,11 @@ class Settings:
             touch_tolerance_m=touch_tol, batch_size=bs, chunk_rows=chunk_rows,
             flights_per_shard=fps, out_dir=Path(str(out.dir)).expanduser().resolve(), overwrite=bool(out.overwrite),
             progress=bool(out.get("progress", True)), compression=str(out.compression),
+            shard_workers=shard_workers,
             sensors=suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate),
             render=raymarch.RenderConfig.from_cfg(rc), vmap_frames=vmap_frames,
             wind=WindConfig.from_cfg((cfg.get("environment") or {}).get("wind")),
-            shard=bool(ph.get("shard", True)),
+            shard=bool(ph.get("shard", True)), engine=engine,
         )
 
 
@@ -244,7 +256,7 @@ def inspect_output(out: Path, fp: str, overwrite: bool) -> tuple[dict, bool]:
 
 
 def _frames_present(out: Path, shard: Path) -> bool:
-    """Every frame a shard names is on disk (a shard is written only after its frames are)."""
+    """Every frame a shard names is on disk (the journal lists a shard only once its frames are)."""
     names = [n for n in pq.read_schema(shard).names if n in ("image_name", "depth_name")]
     table = pq.read_table(shard, columns=names)
     return all((out / f).exists() for n in names for f in table.column(n).drop_null().to_pylist())
@@ -361,8 +373,14 @@ def plan_job(s: Settings, cfg: DictConfig) -> JobPlan:
     return JobPlan(region, hf, ids, trajs, info, durations, records, mission_block, n_rows)
 
 
+ENGINES = ("mjx", "rigid_body")
+
+
 def physics_of(s: Settings, hf):
-    """(MJX model over the heightfield, controller parameters) for the job's vehicle."""
+    """(physics model, controller parameters) for the job's vehicle: the MJX model over the
+    heightfield, or the closed-form rigid body of the same MJCF (physics.engine=rigid_body)."""
+    if s.engine == "rigid_body":
+        return rigid_body.build_model(s.vehicle, 1.0 / s.physics_rate_hz), ctl.make_params(s.vehicle, s.controller)
     geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m),
                                              float(hf.dx_m), float(hf.dy_m))
     _, model = quadrotor.build_model(s.vehicle, geo, 1.0 / s.physics_rate_hz, s.terrain_contact)
@@ -450,7 +468,8 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
         },
         "environment": {"wind": s.wind.manifest()},
         "physics": {
-            "engine": "mujoco-mjx", "rate_hz": s.physics_rate_hz, "integrator": "Euler",
+            "engine": "mujoco-mjx" if s.engine == "mjx" else "rigid_body (closed-form MuJoCo dynamics of the vehicle MJCF)",
+            "rate_hz": s.physics_rate_hz, "integrator": "Euler",
             "terrain_contact": s.terrain_contact,
             "crash_check": "MJX sphere-heightfield contact" if s.terrain_contact else "height query h(x, y) under the collision sphere",
             "vehicle": dataclasses.asdict(s.vehicle), "controller": dataclasses.asdict(s.controller),
@@ -484,7 +503,10 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     render_stage = writer = None
     if s.rendering:
         planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in n_rows))
-        cap = s.render.batch_frames or (64 if jax.default_backend() == "cpu" else 1024)
+        # Device memory goes with pixels: the default is 64 (CPU) or 1024 (GPU) frames of
+        # 320×240 per call, fewer for larger images (1024 frames of 640×480 do not fit an 80 GB GPU).
+        px = s.sensors.camera.width * s.sensors.camera.height
+        cap = s.render.batch_frames or max(1, (64 if jax.default_backend() == "cpu" else 1024) * 320 * 240 // px)
         chunk = max(1, min(cap, 1 << max(planned - 1, 0).bit_length()))  # few compiled shapes
         vmap_frames = s.vmap_frames or (1 if jax.default_backend() == "cpu" else chunk)
         fbar = tqdm(total=planned, unit="frame", desc="frames", disable=not s.progress, dynamic_ncols=True, position=1)
@@ -499,17 +521,22 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     B_dev = sharding.round_batch(B, mesh)
     model, hf_dev, cp = sharding.replicate((model, hf, cp), mesh)
     total_rows = int(n_rows.sum())
-    log.info("simulating %d flights in %d batch(es) of %d on %s%s, %s", s.num_flights, len(batches), B,
+    log.info("simulating %d flights in %d batch(es) of %d on %s%s, %s, %s", s.num_flights, len(batches), B,
              jax.default_backend(), f" × {sharding.device_count(mesh)} devices" if mesh is not None else "",
+             "MJX" if s.engine == "mjx" else "closed-form rigid body",
              "MJX terrain contact" if s.terrain_contact else "height-query crash check")
     bar = tqdm(total=total_rows, unit="row", unit_scale=True, desc="flights 0/%d" % s.num_flights,
                disable=not s.progress, dynamic_ncols=True)
     shard_recs = {}
     flights_done = 0
+    # Seconds spent per stage (the simulate and the writer stages overlap: batch k is written while
+    # k+1 simulates), for the summary: where a job's time goes, to size a cluster job by.
+    stage_s = {"setup": time.time() - t_start, "simulate": 0.0, "render": 0.0, "frames_wait": 0.0, "shards_wait": 0.0}
 
     def simulate(b0, b1) -> tuple:
         """The batch's rows into a spool on disk."""
         T = int(n_rows[b0:b1].max())
+        t0 = time.time()
         spool = BatchSpool(tmp_root / f"batch-{b0:08d}", b1 - b0, T, _SPOOL)
         try:
             states = None
@@ -517,7 +544,9 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
                                                           mesh):
                 spool.put(r0, rows_to_columns(rows), n_valid)
                 bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
-            return spool, np.asarray(states.crash_time_s)
+            crash_t = np.asarray(states.crash_time_s)
+            stage_s["simulate"] += time.time() - t0
+            return spool, crash_t
         except BaseException:
             spool.close()
             raise
@@ -526,17 +555,33 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
         """Frames, then shards, then the journal, of one simulated batch (on the writer thread)."""
         nonlocal flights_done
         try:
-            plan = {}
-            if render_stage is not None:  # frames first: a shard is written only once its frames are
-                plan = render_stage.plan(spool, b1 - b0, n_rows[b0:b1])
-                render_stage.render_batch(spool, ids[b0:b1], plan, flight_keys[b0:b1],
-                                          jax.tree_util.tree_map(lambda v: v[b0:b1], looks))
-                writer.drain()
-            for (f0, f1), name in zip(shard_ranges, names):
-                rec = _write_shard(out, name, spool, f0 - b0, f1 - b0, ids[f0:f1], n_rows[f0:f1], s, region,
-                                   manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
-                                   {j - (f0 - b0): plan[j] for j in range(f0 - b0, f1 - b0) if j in plan})
-                shard_recs[name] = rec
+            # Which rows get a frame is known before any is drawn, so the shards (their image_name
+            # column) are written by the shard pool while the batch renders and the PNG pool
+            # encodes. The journal lists them only once both are on disk: a killed run never trusts
+            # a shard whose frames are missing.
+            t0 = time.time()
+            plan = render_stage.plan(spool, b1 - b0, n_rows[b0:b1]) if render_stage is not None else {}
+            jobs = {name: shard_pool.submit(_write_shard, out, name, spool, f0 - b0, f1 - b0, ids[f0:f1], n_rows[f0:f1],
+                                            s, region, manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
+                                            {j - (f0 - b0): plan[j] for j in range(f0 - b0, f1 - b0) if j in plan})
+                    for (f0, f1), name in zip(shard_ranges, names)}
+            try:
+                if render_stage is not None:
+                    render_stage.render_batch(spool, ids[b0:b1], plan, flight_keys[b0:b1],
+                                              jax.tree_util.tree_map(lambda v: v[b0:b1], looks))
+                    stage_s["render"] += time.time() - t0
+                    t1 = time.time()
+                    writer.drain()
+                    stage_s["frames_wait"] += time.time() - t1
+                t1 = time.time()
+                recs = {name: job.result() for name, job in jobs.items()}
+                stage_s["shards_wait"] += time.time() - t1
+            finally:
+                for job in jobs.values():  # the spool must outlive every shard writer
+                    job.cancel()
+                    if not job.cancelled():
+                        job.exception()
+            shard_recs.update(recs)
         finally:
             spool.close()
         flights_done += b1 - b0
@@ -547,6 +592,7 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
     # Streaming: batch k is rendered and written on one writer thread while the device simulates
     # batch k+1; at most two batches are in flight (one simulating, one being written).
     finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rfodg-writer")
+    shard_pool = ThreadPoolExecutor(max_workers=s.shard_workers, thread_name_prefix="rfodg-shard")
     pending = None
     try:
         for b0, b1 in batches:
@@ -575,6 +621,7 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
             pending.result()
     finally:
         finisher.shutdown(wait=True)
+        shard_pool.shutdown(wait=True)
         bar.close()
         if writer is not None:
             writer.close()
@@ -589,6 +636,7 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
         "tracking_rms_m_median": float(np.median([f["tracking_rms_m"] for f in manifest["flights"]])),
         "wall_time_s": round(time.time() - t_start, 2), "jax_backend": jax.default_backend(),
         "devices": sharding.device_count(mesh), "device_memory_peak_mb": _device_peak_mb(),
+        "stage_s": {k: round(v, 2) for k, v in stage_s.items()},
     }
     manifest["shards"] = [shard_recs[k] for k in sorted(shard_recs)]
     manifest["complete"] = True
