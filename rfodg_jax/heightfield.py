@@ -24,6 +24,9 @@ class Heightfield:
     y0_m: jnp.ndarray  # world y of row 0 (south-most pixel centre)
     dx_m: jnp.ndarray
     dy_m: jnp.ndarray
+    # (ny-1, nx-1, 4): each cell's corner heights z[j,i], z[j,i+1], z[j+1,i], z[j+1,i+1], so a
+    # query gathers one 16-byte record instead of four scattered values (≈2× faster ray marches)
+    cells_m: jnp.ndarray | None = None
 
     @property
     def shape(self):
@@ -38,7 +41,9 @@ class Heightfield:
 
 def make_heightfield(z_south_up_m, x0_m, y0_m, dx_m, dy_m) -> Heightfield:
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
-    return Heightfield(f32(np.asarray(z_south_up_m, np.float32)), f32(x0_m), f32(y0_m), f32(dx_m), f32(dy_m))
+    z = np.asarray(z_south_up_m, np.float32)
+    cells = np.stack([z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]], -1)
+    return Heightfield(f32(z), f32(x0_m), f32(y0_m), f32(dx_m), f32(dy_m), f32(cells))
 
 
 def height_at(hf: Heightfield, x_m, y_m):
@@ -54,11 +59,12 @@ def height_at(hf: Heightfield, x_m, y_m):
     j0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, ny - 2)
     fu = u - i0
     fv = v - j0
-    z = hf.z_m
-    z00 = z[j0, i0]
-    z01 = z[j0, i0 + 1]
-    z10 = z[j0 + 1, i0]
-    z11 = z[j0 + 1, i0 + 1]
+    if hf.cells_m is not None:
+        c = hf.cells_m[j0, i0]
+        z00, z01, z10, z11 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
+    else:
+        z = hf.z_m
+        z00, z01, z10, z11 = z[j0, i0], z[j0, i0 + 1], z[j0 + 1, i0], z[j0 + 1, i0 + 1]
     return (z00 * (1 - fu) + z01 * fu) * (1 - fv) + (z10 * (1 - fu) + z11 * fu) * fv
 
 
@@ -72,45 +78,62 @@ def inside(hf: Heightfield, x_m, y_m, margin_m=0.0):
     )
 
 
+MARCH_FORMS = ("vector", "early_exit", "unrolled")
+
+
 def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 128, n_refine: int = 24,
-             early_exit: bool = False):
+             march: str = "vector"):
     """Ray parameter t of the first intersection of origin_m + t·direction with the bilinear
     terrain surface, for t in [t_min, t_max] (t is in units of |direction|: metres for a unit
     direction, z-depth for a camera ray whose optical-z component is 1).
 
     The ray is sampled at ``n_steps`` even steps over [t_min, t_max] for the first sample at or below
-    the surface — all at once, or with ``early_exit`` in a while loop that stops as soon as every ray
-    of the batch has hit (the renderer's many rays gain; inside the physics scan on a GPU, where
-    each loop turn costs a host round trip, the vectorised form is faster) — then the crossing
-    in that step is refined by bisection (``n_refine`` halvings) and a last linear interpolation of
-    the gap. A ray can miss only a feature thinner than one step along it. MJX's own ray has no
-    heightfield case, hence this. Returns (t, hit): t is NaN where the ray finds no terrain inside
-    the grid within the limits (open sky, leaving the mapped region, or starting under the surface).
-    For one ray; vmap for many.
+    the surface, then the crossing in that step is refined by bisection (``n_refine`` halvings) and
+    a last linear interpolation of the gap. A ray can miss only a feature thinner than one step
+    along it. ``march`` is the loop form, the same result each way:
+
+    * ``vector``: all samples as one array, then the first below (one ray, many samples: the LiDAR);
+    * ``early_exit``: a while loop that stops as soon as every ray of a vmapped batch has hit;
+    * ``unrolled``: a straight line of samples, which XLA fuses into one pass over a batch of rays
+      with each ray's state in registers (the renderer's many rays).
+
+    MJX's own ray has no heightfield case, hence this. Returns (t, hit): t is NaN where the ray
+    finds no terrain inside the grid within the limits (open sky, leaving the mapped region, or
+    starting under the surface). For one ray; vmap for many.
     """
+    if march not in MARCH_FORMS:
+        raise ValueError(f"march must be one of {MARCH_FORMS}, got {march!r}")
     origin_m = jnp.asarray(origin_m, jnp.float32)
     direction = jnp.asarray(direction, jnp.float32)
     t_min = jnp.asarray(t_min, jnp.float32)
     t_max = jnp.asarray(t_max, jnp.float32)
     step = (t_max - t_min) / (n_steps - 1)
 
+    (ox, oy, oz), (dx, dy, dz) = origin_m, direction  # components once: under vmap, whole arrays
+
     def gap(t):
-        p = origin_m + t * direction
-        return p[2] - height_at(hf, p[0], p[1])
+        return oz + t * dz - height_at(hf, ox + t * dx, oy + t * dy)
 
     starts_below = gap(t_min) <= 0.0
 
-    if early_exit:
+    if march == "early_exit":
         def more(c):
             i, found = c
             return (i < n_steps) & ~found
 
-        def march(c):
+        def march_(c):
             i, _ = c
             return i + 1, gap(t_min + i.astype(jnp.float32) * step) <= 0.0
 
-        i, found = jax.lax.while_loop(more, march, (jnp.int32(1), starts_below))
+        i, found = jax.lax.while_loop(more, march_, (jnp.int32(1), starts_below))
         k = i - 1
+    elif march == "unrolled":
+        # The first sample below as a running minimum: each sample's test is independent of the
+        # others and k is used once per turn, so the chain stays linear when XLA fuses it.
+        k = jnp.where(starts_below, 0, n_steps)  # n_steps: no sample below
+        for i in range(1, n_steps):
+            k = jnp.minimum(k, jnp.where(gap(t_min + i * step) <= 0.0, i, n_steps))
+        found = k < n_steps
     else:
         under = jax.vmap(gap)(t_min + jnp.arange(n_steps, dtype=jnp.float32) * step) <= 0.0
         found = jnp.any(under)
@@ -124,6 +147,8 @@ def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 
         b = gap(mid) <= 0.0
         return jnp.where(b, lo, mid), jnp.where(b, mid, hi)
 
+    # A loop, never unrolled: unrolled, each halving uses lo and hi twice and XLA's fusion, which
+    # recomputes a cheap producer for each consumer, makes that 2^n_refine times the work.
     lo, hi = jax.lax.fori_loop(0, n_refine, bisect, (lo, hi))
     glo, ghi = gap(lo), gap(hi)
     t = jnp.where(ghi != glo, lo + (hi - lo) * glo / (glo - ghi), hi)

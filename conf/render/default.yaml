@@ -5,9 +5,10 @@ depth: false              # also write 16-bit depth PNGs (z-depth in the optical
 depth_scale_m: 0.001      # metres per depth count: 0.001 = millimetres (ROS 16UC1); 0 = no measurement
 march_steps: 16           # samples over the stretch of a ray that can meet terrain (see README: Rendering)
 refine_steps: 6           # bisections of the step that crosses the surface
+march: auto               # ray-march loop form, the same image either way: early_exit (auto on CPU) or unrolled (auto on GPU)
 max_depth_m: 5000.0       # rays longer than this see sky
 sky_rgb: [0.80, 0.86, 0.93]
-batch_frames: null        # frames per device call (≈ 5 MB of device memory each); null: 64 on CPU, 1024 on GPU
+batch_frames: null        # frames per device call (≈ 6 MB of device memory per 320×240 frame); null: 64 on CPU, 1024 on GPU at 320×240, fewer for larger images
 vmap_frames: null         # frames rendered side by side; null: 1 on CPU (cache-friendly), batch_frames on GPU
 png_workers: 0            # PNG encoder threads; 0: one per CPU core
 png_compression: 1        # OpenCV PNG compression 0-9 (lossless at every level; 1 is fast)

@@ -27,6 +27,19 @@ from rfodg_jax.render import appearance as app
 from rfodg_jax.render.texture import Texture, sample_rgb
 
 
+MARCH_MODES = ("auto", "early_exit", "unrolled")
+
+
+def march_form(cfg: "RenderConfig") -> str:
+    """The ray-march loop form (:func:`rfodg_jax.heightfield.ray_cast`) for ``render.march``;
+    auto: ``early_exit`` on a CPU (a frame's rays stop marching once all have hit), ``unrolled``
+    on a GPU (one fused pass per ray; a loop keeps every ray's state in device memory between
+    turns). README: Performance has both measured."""
+    if cfg.march == "auto":
+        return "early_exit" if jax.default_backend() == "cpu" else "unrolled"
+    return cfg.march
+
+
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
     """Static renderer settings (each value compiles its own renderer)."""
@@ -36,9 +49,10 @@ class RenderConfig:
     depth_scale_m: float = 0.001  # metres per count of the 16-bit depth PNG (0.001: millimetres)
     march_steps: int = 48  # samples over the stretch of a ray that can meet terrain
     refine_steps: int = 12  # bisections of the step that crosses the surface
+    march: str = "auto"  # ray-march loop form: "early_exit" or "unrolled" (the same image); auto: by backend
     max_depth_m: float = 5000.0  # rays longer than this (z-depth) see sky
     sky_rgb: tuple = (0.80, 0.86, 0.93)
-    batch_frames: int = 0  # frames per device call (bounds device memory); 0: 64 on CPU, 1024 on GPU
+    batch_frames: int = 0  # frames per device call (bounds device memory); 0: 64 on CPU, 1024 on GPU (at 320×240)
     png_workers: int = 0  # PNG encoders; 0: one per CPU core
     png_compression: int = 1  # cv2.IMWRITE_PNG_COMPRESSION 0–9 (lossless at every level)
     appearance: app.AppearanceConfig = app.AppearanceConfig()
@@ -60,13 +74,16 @@ class RenderConfig:
                 raise ConfigError(f"render.{name} must be in [{lo}, {hi}], got {v!r}")
             return x
 
+        march = str(c.get("march", "auto"))
+        if march not in MARCH_MODES:
+            raise ConfigError(f"render.march must be one of {', '.join(MARCH_MODES)}, got {march!r}")
         sky = tuple(float(v) for v in c.get("sky_rgb", cls.sky_rgb))
         if len(sky) != 3 or not all(0 <= v <= 1 for v in sky):
             raise ConfigError("render.sky_rgb must be three values in [0, 1]")
         return cls(
             enabled=bool(c.get("enabled", True)), depth=bool(c.get("depth", False)),
             depth_scale_m=num("depth_scale_m", 1e-6, 10.0), march_steps=num("march_steps", 8, 100000, int),
-            refine_steps=num("refine_steps", 0, 64, int), max_depth_m=num("max_depth_m", 1.0, 1e7),
+            refine_steps=num("refine_steps", 0, 64, int), march=march, max_depth_m=num("max_depth_m", 1.0, 1e7),
             sky_rgb=sky, batch_frames=num("batch_frames", 0, 1 << 20, int) if c.get("batch_frames") is not None else 0, png_workers=num("png_workers", 0, 1024, int),
             png_compression=num("png_compression", 0, 9, int),
             appearance=app.AppearanceConfig.from_cfg(c.get("appearance")))
@@ -79,7 +96,7 @@ class RenderConfig:
     def manifest(self) -> dict:
         return {
             "enabled": self.enabled, "renderer": "JAX ray-march of the bilinear heightfield, bilinear orthophoto colour",
-            "march_steps": self.march_steps, "refine_steps": self.refine_steps, "max_depth_m": self.max_depth_m,
+            "march_steps": self.march_steps, "refine_steps": self.refine_steps, "march": self.march, "max_depth_m": self.max_depth_m,
             "sky_rgb": list(self.sky_rgb), "rgb": "8-bit sRGB PNG, 3 channels",
             "depth": ({"enabled": True, "encoding": "16-bit single-channel PNG (16UC1)", "quantity": "z-depth in the optical frame",
                        "scale_m": self.depth_scale_m, "unit": "mm" if self.depth_scale_m == 0.001 else f"{self.depth_scale_m} m",
@@ -203,7 +220,8 @@ def render_frame(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, lo
 
     def one_ray(d):
         t0, t1 = local_limits(cfg, scene, o, d)
-        return ray_cast(scene.hf, o, d, t0, t1, n_steps=cfg.march_steps, n_refine=cfg.refine_steps, early_exit=True)
+        return ray_cast(scene.hf, o, d, t0, t1, n_steps=cfg.march_steps, n_refine=cfg.refine_steps,
+                        march=march_form(cfg))
 
     t, ok = jax.vmap(one_ray)(d)
     p = o + jnp.where(ok, t, 0.0)[:, None] * d
