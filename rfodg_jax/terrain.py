@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
-from rasterio.enums import Resampling
+from rasterio.enums import MaskFlags, Resampling
 from rasterio.fill import fillnodata
 from rasterio.transform import Affine
 from rasterio.warp import reproject
@@ -228,6 +228,14 @@ def _same_grid(ds, grid: WorldGrid) -> bool:
             and ds.transform.almost_equals(grid.transform, precision=1e-6))
 
 
+def _valid_mask(ds) -> np.ndarray:
+    """The dataset's valid-pixel mask; all True without reading it when GDAL says every pixel is
+    valid (no nodata, alpha or mask band: reading a 57-megapixel mask costs seconds)."""
+    if all(MaskFlags.all_valid in flags for flags in ds.mask_flag_enums):
+        return np.ones((ds.height, ds.width), bool)
+    return ds.dataset_mask() > 0
+
+
 def read_ortho(path, grid: WorldGrid):
     """Resample an RGB(A) orthophoto GeoTIFF onto ``grid``.
 
@@ -240,7 +248,7 @@ def read_ortho(path, grid: WorldGrid):
         scale = 1.0 / 257.0 if ds.dtypes[0] == "uint16" else 1.0
         if _same_grid(ds, grid):
             rgb = ds.read([1, 2, 3])
-            valid = ds.dataset_mask() > 0
+            valid = _valid_mask(ds)
             on_grid = True
         else:
             rgb = np.zeros((3, grid.ny, grid.nx), np.float32)
