@@ -1,7 +1,7 @@
 # Parametric flights: circles (paper Eq. 1) and lemniscates (Eq. 2), drawn per flight.
 name: mixed
 types: [circle, lemniscate]   # drawn uniformly per flight
-num_flights: 64
+num_flights: 8                 # sized so the default job finishes in under a minute on a 2-core CPU; scale up freely
 first_flight_id: 0            # flight ids are first_flight_id .. first_flight_id + num_flights - 1
 duration_s: 60.0              # per flight; or set loops or distance_m (and duration_s: null)
 loops: null                   # number of full loops (2π/ω each) per flight
