@@ -18,6 +18,7 @@ def main(cfg: DictConfig) -> None:
     # Libraries (JAX, MJX) chat at INFO on the root logger; keep their warnings, show our progress.
     logging.getLogger().setLevel(logging.WARNING)
     log.setLevel(logging.INFO)
+    from rfodg_jax import compile_cache, default_region
     from rfodg_jax.errors import RfodgError
     from rfodg_jax.pipeline import generate
 
@@ -25,6 +26,7 @@ def main(cfg: DictConfig) -> None:
     from hydra.types import RunMode
 
     hc = HydraConfig.get()
+    compile_cache.enable(default_region.cache_dir((cfg.get("terrain") or {}).get("cache_dir")).parent)
     try:
         sweep = None
         if hc.mode == RunMode.MULTIRUN:

@@ -307,3 +307,27 @@ def test_terrain_contact_mode_through_the_job(tmp_path, default_region):
     assert m["physics"]["terrain_contact"] is True and "contact" in m["physics"]["crash_check"]
     assert m["summary"]["crashed_flights"] == 0 and m["summary"]["rows"] == 2 * 601
     assert max(f["tracking_rms_m"] for f in m["flights"]) < 0.5
+
+
+def test_compilation_cache_switch(tmp_path, monkeypatch):
+    """The CLI's persistent compilation cache: under the cache root by default, moved or turned
+    off by RFODG_XLA_CACHE; the jax setting is restored afterwards."""
+    import jax
+
+    from rfodg_jax import compile_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv("RFODG_XLA_CACHE", "0")
+        assert compile_cache.enable(tmp_path) is None
+        assert jax.config.jax_compilation_cache_dir == before
+        monkeypatch.delenv("RFODG_XLA_CACHE")
+        assert compile_cache.enable(tmp_path) == tmp_path / "xla"
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "xla") and (tmp_path / "xla").is_dir()
+        monkeypatch.setenv("RFODG_XLA_CACHE", str(tmp_path / "elsewhere"))
+        assert compile_cache.enable(tmp_path) == tmp_path / "elsewhere"
+        (tmp_path / "file").write_text("")
+        monkeypatch.setenv("RFODG_XLA_CACHE", str(tmp_path / "file" / "x"))  # cannot be made: off, with a warning
+        assert compile_cache.enable(tmp_path) is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

@@ -18,7 +18,8 @@ JOB = ["trajectory.num_flights=2", "trajectory.duration_s=1", "render.enabled=fa
 
 
 def sweep(tmp_path, *args):
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # the jobs share a persistent compilation cache (rfodg_jax.compile_cache), here a private one
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RFODG_XLA_CACHE": str(tmp_path / "xla")}
     r = subprocess.run([sys.executable, str(REPO / "scripts" / "generate.py"), "-m", *args, *JOB,
                         f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=tmp_path, env=env, capture_output=True,
                        text=True, timeout=900)
@@ -52,6 +53,7 @@ def test_joblib_sweep_writes_one_indexed_dataset_per_job(tmp_path):
     assert manifests[0]["sweep"]["overrides"][0] == "seed=0"
     assert not (tmp_path / "rfodg_output").exists()  # datasets live in the sweep, not the working folder
     assert "sweep index" in r.stdout + r.stderr
+    assert any((tmp_path / "xla").iterdir())  # compiled programs were cached for later jobs and reruns
 
 
 @pytest.mark.slow
