@@ -552,7 +552,7 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
             raise
 
     def finish(b0, b1, shard_ranges, names, spool, crash_t):
-        """Frames, then shards, then the journal, of one simulated batch (on the writer thread)."""
+        """Frames and shards of one simulated batch side by side, then the journal (on the writer thread)."""
         nonlocal flights_done
         try:
             # Which rows get a frame is known before any is drawn, so the shards (their image_name
