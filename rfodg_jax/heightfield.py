@@ -26,7 +26,7 @@ class Heightfield:
     dy_m: jnp.ndarray
     # (ny-1, nx-1, 4): each cell's corner heights z[j,i], z[j,i+1], z[j+1,i], z[j+1,i+1], so a
     # query gathers one 16-byte record instead of four scattered values (≈2× faster ray marches)
-    cells_m: jnp.ndarray | None = None
+    cells_m: jnp.ndarray
 
     @property
     def shape(self):
@@ -59,12 +59,8 @@ def height_at(hf: Heightfield, x_m, y_m):
     j0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, ny - 2)
     fu = u - i0
     fv = v - j0
-    if hf.cells_m is not None:
-        c = hf.cells_m[j0, i0]
-        z00, z01, z10, z11 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
-    else:
-        z = hf.z_m
-        z00, z01, z10, z11 = z[j0, i0], z[j0, i0 + 1], z[j0 + 1, i0], z[j0 + 1, i0 + 1]
+    c = hf.cells_m[j0, i0]
+    z00, z01, z10, z11 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
     return (z00 * (1 - fu) + z01 * fu) * (1 - fv) + (z10 * (1 - fu) + z11 * fu) * fv
 
 
@@ -109,10 +105,12 @@ def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 
     t_max = jnp.asarray(t_max, jnp.float32)
     step = (t_max - t_min) / (n_steps - 1)
 
-    (ox, oy, oz), (dx, dy, dz) = origin_m, direction  # components once: under vmap, whole arrays
-
+    # Kept as one 3-vector: with the components split apart, XLA on the CPU (jaxlib 0.10.2)
+    # returned NaN for 12 % of tilted LiDAR beams over the Taif DEM in the jitted sensor, though
+    # the same rays cast alone, or with ray_cast's outputs also returned, hit.
     def gap(t):
-        return oz + t * dz - height_at(hf, ox + t * dx, oy + t * dy)
+        p = origin_m + t * direction
+        return p[2] - height_at(hf, p[0], p[1])
 
     starts_below = gap(t_min) <= 0.0
 
