@@ -68,6 +68,9 @@ _SPOOL = {name: dt for _, names, dt in _ROW_FIELDS for name in names}
 _INTERNAL = {"ref_x", "ref_y", "ref_z", "gps_x", "gps_y", "imu_k", "gps_k", "baro_k", "lidar_k"}
 
 
+ENGINES = ("mjx", "rigid_body")  # physics.engine
+
+
 def rows_to_columns(rows: dict, to_host: bool = True) -> dict:
     """Rollout rows {name: (T, B[, k])} → columns {name: (T, B)}: NumPy on the host (the spool's),
     or, with ``to_host=False``, views of the device arrays (the in-memory stream's)."""
@@ -371,9 +374,6 @@ def plan_job(s: Settings, cfg: DictConfig) -> JobPlan:
     n_rows = np.floor(durations * s.row_rate_hz + 1e-6).astype(np.int64) + 1
 
     return JobPlan(region, hf, ids, trajs, info, durations, records, mission_block, n_rows)
-
-
-ENGINES = ("mjx", "rigid_body")
 
 
 def physics_of(s: Settings, hf):

@@ -26,6 +26,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from rfodg_jax.controller import quat_to_rot
 from rfodg_jax.pytree import pytree_dataclass
 from rfodg_jax.quadrotor import ROTOR_SPIN, QuadrotorParams
 
@@ -81,13 +82,6 @@ def make_data(model: RigidBodyModel) -> RigidBodyData:
                          qacc=z(6), xfrc_applied=z(2, 6), time=jnp.float32(0.0))
 
 
-def _rotate(q, v):
-    """v (body) → world for the unit quaternion q = (w, x, y, z)."""
-    w, u = q[0], q[1:]
-    t = 2.0 * jnp.cross(u, v)
-    return v + w * t + jnp.cross(u, t)
-
-
 def _quat_mul(a, b):
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -114,9 +108,10 @@ def step(model: RigidBodyModel, d: RigidBodyData) -> RigidBodyData:
     q = d.qpos[3:7]
     w = d.qvel[3:6]
     J = model.inertia_kgm2
-    force_w = _rotate(q, wrench_b[0:3]) + d.xfrc_applied[1, 0:3]
+    R_wb = quat_to_rot(q)
+    force_w = R_wb @ wrench_b[0:3] + d.xfrc_applied[1, 0:3]
     lin_acc = force_w / model.mass_kg + jnp.asarray(GRAVITY_W_MPS2, jnp.float32)
-    torque_b = wrench_b[3:6] + _rotate(q * jnp.array([1, -1, -1, -1], jnp.float32), d.xfrc_applied[1, 3:6])
+    torque_b = wrench_b[3:6] + R_wb.T @ d.xfrc_applied[1, 3:6]
     ang_acc = (torque_b - jnp.cross(w, J * w)) / J
     qacc = jnp.concatenate([lin_acc, ang_acc])
     act = d.act + (ctrl - d.act) * model.act_blend if model.na else d.act

@@ -321,18 +321,13 @@ def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[d
         enc(f)
     one = 64 / (time.perf_counter() - t0)
     cores = len(os.sched_getaffinity(0))
-    with ThreadPoolExecutor(cores) as pool:
-        t0 = time.perf_counter()
-        list(pool.map(enc, frames_))
-        allc = n_frames / (time.perf_counter() - t0)
     out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_one_core", "value": one})
-    out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_all_cores", "value": allc, "cores": cores})
-    # the cheaper containers a training pipeline can choose: PNG effort (render.png_compression) and raw arrays
+    # all cores at each level: the job's default (1) and the cheaper or denser containers a training pipeline can choose: PNG effort (render.png_compression) and raw arrays
     for level in (0, 1, 3, 6):
         with ThreadPoolExecutor(cores) as pool:
             t0 = time.perf_counter()
             sizes = list(pool.map(lambda f: cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, level])[1].size, frames_))
-            out.append({"bench": "ceiling", "what": f"png{level}_frames_per_s_all_cores",
+            out.append({"bench": "ceiling", "what": f"png{level}_frames_per_s_all_cores", "cores": cores,
                         "value": n_frames / (time.perf_counter() - t0), "kb_per_frame": float(np.mean(sizes)) / 1024})
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
