@@ -35,14 +35,21 @@ import numpy as np
 
 from omegaconf import OmegaConf
 
-from rfodg_jax import controller, default_region, placement, quadrotor, rigid_body, rollout, terrain
-from rfodg_jax.heightfield import height_at
+from rfodg_jax.physics import controller
+from rfodg_jax.terrain import default_region
+from rfodg_jax.flights import placement
+from rfodg_jax.physics import vehicle as quadrotor
+from rfodg_jax.physics.engines import rigid_body
+from rfodg_jax.physics import rollout
+from rfodg_jax.terrain import region as terrain
+from rfodg_jax.core.config import CONF_PATH
+from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.render import appearance, frames, raymarch, texture
 from rfodg_jax.sensors import suite
 from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
-from rfodg_jax.trajectories import reference
+from rfodg_jax.flights.parametric import reference
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
+CONF = CONF_PATH
 
 
 def device_name() -> str:
@@ -153,7 +160,7 @@ def bench_breakdown(region, batch: int, steps: int, repeats: int, engine: str) -
     parts = [("physics", physics, states.data), ("+controller", with_controller, states.data),
              ("+sensors", with_sensors, (states.data, states.sensors)), ("+crash check", flight_step, states)]
     if engine == "mjx":
-        from rfodg_jax._mjx import mjx
+        from rfodg_jax.physics._mjx import mjx
         import mujoco
         m0 = mjx.put_model(mujoco.MjModel.from_xml_string(FREE_BODY_MJCF))
         d0 = jax.vmap(lambda _: mjx.make_data(m0))(jnp.arange(batch))
@@ -295,7 +302,7 @@ def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[d
     import pyarrow.parquet as pq
     from concurrent.futures import ThreadPoolExecutor
 
-    from rfodg_jax.columns import PAPER_COLUMNS, EXTRA_COLUMNS, schema
+    from rfodg_jax.dataset.columns import PAPER_COLUMNS, EXTRA_COLUMNS, schema
 
     rng = np.random.default_rng(0)
     names = [c for c in PAPER_COLUMNS + EXTRA_COLUMNS if c not in ("image_name", "depth_name")]

@@ -6,7 +6,7 @@
     python scripts/generate.py terrain.dem=path/to/dem.tif terrain.ortho=path/to/ortho.tif
 """
 
-from rfodg_jax.cli import main
+from rfodg_jax.job.cli import main
 
 if __name__ == "__main__":
     main()

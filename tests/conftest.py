@@ -64,7 +64,7 @@ def hills(h, w, base=800.0, amp=120.0, seed=0):
 @pytest.fixture(scope="session")
 def default_region():
     """(dem path, ortho path) of the embedded default region, generated once per session."""
-    from rfodg_jax.default_region import ensure_default_region
+    from rfodg_jax.terrain.default_region import ensure_default_region
 
     return ensure_default_region()
 
@@ -73,7 +73,9 @@ def default_region():
 def sim(tmp_path_factory):
     """A small hilly region (real GeoTIFF in UTM), its MJX model and controller, shared by the
     physics tests so the rollout compiles once."""
-    from rfodg_jax import controller, quadrotor, terrain
+    from rfodg_jax.physics import controller
+    from rfodg_jax.physics import vehicle as quadrotor
+    from rfodg_jax.terrain import region as terrain
 
     d = tmp_path_factory.mktemp("sim_terrain")
     z = hills(80, 120, base=900.0, amp=150.0, seed=3)
@@ -92,7 +94,9 @@ def sensor_config(**overrides):
     """The default sensor config (conf/sensors/default.yaml) with dotted-key overrides."""
     from omegaconf import OmegaConf
 
-    c = OmegaConf.load(REPO / "conf" / "sensors" / "default.yaml")
+    from rfodg_jax.core.config import CONF_PATH
+
+    c = OmegaConf.load(CONF_PATH / "sensors" / "default.yaml")
     for k, v in overrides.items():
         OmegaConf.update(c, k, v, merge=False)
     return c
@@ -119,7 +123,7 @@ def cfg(*overrides):
     """The job's Hydra config composed with overrides (real Hydra, the repository's conf/)."""
     from hydra import compose, initialize_config_dir
 
-    from rfodg_jax.cli import CONF_DIR
+    from rfodg_jax.job.cli import CONF_DIR
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
@@ -128,7 +132,7 @@ def cfg(*overrides):
 @pytest.fixture(scope="session")
 def rendered(tmp_path_factory, default_region):
     """A tiny dataset with frames and depth, generated once per session (treat as read-only)."""
-    from rfodg_jax.pipeline import generate
+    from rfodg_jax.job.generate import generate
 
     out = tmp_path_factory.mktemp("ds") / "frames"
     generate(cfg(*FRAMES, f"output.dir={out}"))
@@ -140,14 +144,14 @@ def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None, s
     import jax
     import jax.numpy as jnp
 
-    from rfodg_jax import rollout
+    from rfodg_jax.physics import rollout
 
-    from rfodg_jax.placement import flight_keys
+    from rfodg_jax.flights.placement import flight_keys
 
     model = sim["model"] if model is None else model
     sensors = sim["sensors"] if sensors is None else sensors
     trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
-    from rfodg_jax.wind import WindConfig
+    from rfodg_jax.physics.wind import WindConfig
 
     wind_cfg = WindConfig() if wind_cfg is None else wind_cfg
     states = rollout.init_flights(model, sim["cp"], sensors, trajs, flight_keys(seed, np.arange(BATCH)), wind_cfg=wind_cfg)

@@ -13,15 +13,15 @@ import pytest
 import rasterio
 from conftest import TINY, cfg
 
-from rfodg_jax.dataset import Dataset, DatasetError, named_rows
+from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
 from rfodg_jax.evaluate import image_to_map, reference
 from rfodg_jax.evaluate.cli import main as evaluate_main
 from rfodg_jax.evaluate.config import EvalConfig
 from rfodg_jax.evaluate.geometry import world_heightfield
 from rfodg_jax.evaluate.run import evaluate
 from rfodg_jax.export.kml import KML_NS
-from rfodg_jax.poses import mount, rotations
-from rfodg_jax.errors import ConfigError
+from rfodg_jax.dataset.poses import mount, rotations
+from rfodg_jax.core.errors import ConfigError
 
 FAST = {"sift": {"frames_per_flight": 0}, "plots": {"enabled": False}, "progress": False}
 
@@ -124,7 +124,7 @@ def test_kml_follows_the_kml_22_structure(evaluated, rendered):
             np.testing.assert_allclose(xyz[0], [a["gt_longitude"][0], a["gt_latitude"][0], a["gt_amsl"][0]], atol=1e-2)
             assert len(xyz) == len(a["timestamp"][::200])  # a vertex every kml_every_s = 1 s
         else:
-            from rfodg_jax.dataset import sample_rows
+            from rfodg_jax.dataset.reader import sample_rows
 
             fixes = sample_rows(a["gps_stamp"])
             assert len(xyz) == len(fixes)

@@ -9,10 +9,10 @@ import numpy as np
 import pyarrow.csv as pacsv
 import pytest
 
-from rfodg_jax.columns import PAPER_COLUMNS
-from rfodg_jax.dataset import Dataset, DatasetError
+from rfodg_jax.dataset.columns import PAPER_COLUMNS
+from rfodg_jax.dataset.reader import Dataset, DatasetError
 from rfodg_jax.export import cli, csv, kml, rosbag
-from rfodg_jax.loaders import IMU, FrameDataset, collate, sequence_batches
+from rfodg_jax.dataset.loaders import IMU, FrameDataset, collate, sequence_batches
 
 
 @pytest.fixture(scope="module")

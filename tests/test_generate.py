@@ -12,10 +12,10 @@ import pytest
 import rasterio
 from conftest import REPO, TINY, cfg, hills, write_tif
 
-from rfodg_jax.columns import PAPER_COLUMNS
-from rfodg_jax.errors import ConfigError, OutputError, PlacementError, TerrainError
-from rfodg_jax.geo import WorldFrame
-from rfodg_jax.pipeline import generate
+from rfodg_jax.dataset.columns import PAPER_COLUMNS
+from rfodg_jax.core.errors import ConfigError, OutputError, PlacementError, TerrainError
+from rfodg_jax.terrain.world_frame import WorldFrame
+from rfodg_jax.job.generate import generate
 
 def shard_hashes(out):
     return {r["path"]: r["sha256"] for r in json.loads((out / "manifest.json").read_text())["shards"]}
@@ -247,7 +247,7 @@ def test_cli_bad_input_exits_2_with_message(tmp_path):
 
 def test_sensor_columns_are_consistent_with_truth(dataset):
     """The written measurements sit where the truth says, within their noise, on their grids."""
-    from rfodg_jax.geo import WorldFrame
+    from rfodg_jax.terrain.world_frame import WorldFrame
 
     m = json.loads((dataset / "manifest.json").read_text())
     t = pq.read_table(dataset / "shards" / "part-00000.parquet")
@@ -274,7 +274,7 @@ def test_sensor_columns_are_consistent_with_truth(dataset):
 
 
 def test_interrupted_run_looks_incomplete_and_resumes(dataset, tmp_path, monkeypatch):
-    import rfodg_jax.pipeline as pl
+    import rfodg_jax.job.generate as pl
 
     out = tmp_path / "killed"
     real = pl._write_shard
@@ -314,7 +314,7 @@ def test_compilation_cache_switch(tmp_path, monkeypatch):
     off by RFODG_XLA_CACHE; the jax setting is restored afterwards."""
     import jax
 
-    from rfodg_jax import compile_cache
+    from rfodg_jax.job import compile_cache
 
     before = jax.config.jax_compilation_cache_dir
     try:

@@ -1,6 +1,6 @@
 import numpy as np
 
-from rfodg_jax.geo import WorldFrame, world_frame_for
+from rfodg_jax.terrain.world_frame import WorldFrame, world_frame_for
 
 
 def test_world_frame_origin_and_axes():

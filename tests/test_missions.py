@@ -10,13 +10,13 @@ import pytest
 from conftest import MISSIONS, SHARED_DATA, TINY, cfg, hills, write_tif
 from rasterio.transform import from_origin
 
-from rfodg_jax import terrain
-from rfodg_jax.errors import ConfigError
-from rfodg_jax.heightfield import height_at
-from rfodg_jax.missions import path as mpath
-from rfodg_jax.missions.flights import MissionConfig, plan_flights
-from rfodg_jax.missions.read import AMSL, RELATIVE, TERRAIN, MissionError, read_mission
-from rfodg_jax.pipeline import generate
+from rfodg_jax.terrain import region as terrain
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.heightfield import height_at
+from rfodg_jax.flights.missions import path as mpath
+from rfodg_jax.flights.missions.plan import MissionConfig, plan_flights
+from rfodg_jax.flights.missions.read import AMSL, RELATIVE, TERRAIN, MissionError, read_mission
+from rfodg_jax.job.generate import generate
 
 
 MISSION_TINY = [o for o in TINY if not o.startswith("trajectory.num_flights")]
@@ -162,7 +162,7 @@ def test_a_csv_mission_flies_through_the_job(tmp_path, region):
     assert math.hypot(t.column("tx").to_numpy()[0] - wp0[0], t.column("ty").to_numpy()[0] - wp0[1]) < 0.01
     # The evaluation rebuilds the mission's reference from the manifest record alone: its tracking
     # error is the job's own, which used the reference inside the rollout.
-    from rfodg_jax.dataset import Dataset
+    from rfodg_jax.dataset.reader import Dataset
     from rfodg_jax.evaluate.reference import alignment
 
     ds = Dataset(out)

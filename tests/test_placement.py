@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from rfodg_jax.errors import ConfigError, PlacementError
-from rfodg_jax.heightfield import height_at
-from rfodg_jax.placement import PlacementConfig, place_flights
-from rfodg_jax.trajectories import position
+from rfodg_jax.core.errors import ConfigError, PlacementError
+from rfodg_jax.core.heightfield import height_at
+from rfodg_jax.flights.placement import PlacementConfig, place_flights
+from rfodg_jax.flights.parametric import position
 
 CFG = PlacementConfig(radius_m=(40.0, 120.0), speed_mps=(3.0, 7.0), clearance_m=(30.0, 50.0), margin_m=60.0,
                       max_attempts=64)
@@ -91,8 +91,8 @@ def test_distance_sets_each_flights_duration_to_cover_it():
     (arc length integrated densely), for circles and lemniscates alike."""
     from conftest import cfg
 
-    from rfodg_jax.pipeline import Settings, flight_distances_m, flight_durations
-    from rfodg_jax.trajectories import Parametric, basis_from_normal
+    from rfodg_jax.job.generate import Settings, flight_distances_m, flight_durations
+    from rfodg_jax.flights.parametric import Parametric, basis_from_normal
 
     s = Settings.from_cfg(cfg("trajectory.duration_s=null", "trajectory.distance_m=[3000,15000]"))
     ids = np.arange(4)

@@ -11,9 +11,9 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import FRAMES, TINY, cfg, sensor_suite
 
-from rfodg_jax import terrain
-from rfodg_jax.heightfield import height_at, make_heightfield
-from rfodg_jax.pipeline import generate
+from rfodg_jax.terrain import region as terrain
+from rfodg_jax.core.heightfield import height_at, make_heightfield
+from rfodg_jax.job.generate import generate
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render import raymarch as rm
 from rfodg_jax.render.texture import make_texture
@@ -47,7 +47,7 @@ def render(cfg, scene, cam, p, q, looks=None, keys=None):
 
 def world_from_pose(p, q, cam_cfg):
     """4×4 T_world_optical from the recorded pose and the manifest's T_base_sensor."""
-    from rfodg_jax.controller import quat_to_rot
+    from rfodg_jax.physics.controller import quat_to_rot
 
     T_wb = np.eye(4)
     T_wb[:3, :3] = np.asarray(quat_to_rot(jnp.asarray(q, jnp.float32)), np.float64)
@@ -107,7 +107,7 @@ def test_painted_points_appear_at_their_projected_pixels(terrain_kind, distortio
     norm = cv2.undistortPoints(targets[:, None, :], K, np.asarray(cam_cfg.distortion),
                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))[:, 0, :]
     dirs = np.c_[norm, np.ones(len(norm))] @ T_wo[:3, :3].T
-    from rfodg_jax.heightfield import ray_cast
+    from rfodg_jax.core.heightfield import ray_cast
 
     t, ok = jax.vmap(lambda d: ray_cast(hf0, T_wo[:3, 3], d, 0.0, 500.0, n_steps=4000, n_refine=30))(jnp.asarray(dirs, jnp.float32))
     assert bool(np.all(ok))
@@ -357,10 +357,10 @@ def test_render_off_writes_no_frames_and_no_names(tmp_path, default_region):
 
 
 def test_the_in_memory_stream_yields_what_the_job_writes(rendered):
-    """rfodg_jax.stream flies the job's config without touching disk: its rows equal the written
+    """rfodg_jax.job.stream flies the job's config without touching disk: its rows equal the written
     shards bit for bit (same batch size) and its frames the written PNGs (within one level)."""
-    from rfodg_jax.dataset import Dataset
-    from rfodg_jax.stream import stream
+    from rfodg_jax.dataset.reader import Dataset
+    from rfodg_jax.job.stream import stream
 
     ds = Dataset(rendered)
     seen = {}

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from conftest import BATCH, run_flights
 
-from rfodg_jax import rigid_body
-from rfodg_jax._mjx import mjx
-from rfodg_jax.placement import PlacementConfig, place_flights
+from rfodg_jax.physics.engines import rigid_body
+from rfodg_jax.physics._mjx import mjx
+from rfodg_jax.flights.placement import PlacementConfig, place_flights
 
 
 def _random_states(n, seed=0):
@@ -30,7 +30,7 @@ def _random_states(n, seed=0):
 def test_one_step_matches_mjx(sim, motor_lag):
     """From random states (tumbling, off-range commands, applied force and torque), one step of the
     closed form and one mjx.step agree to float32 rounding in every quantity the rollout reads."""
-    from rfodg_jax import quadrotor
+    from rfodg_jax.physics import vehicle as quadrotor
 
     vp = sim["vehicle"] if motor_lag else dataclasses.replace(sim["vehicle"], motor_time_constant_s=0.0)
     _, mjx_model = quadrotor.build_model(vp, sim["geo"], 0.005, False)
@@ -77,8 +77,8 @@ def test_rigid_body_flies_the_same_flights(sim):
 def test_rigid_body_refuses_terrain_contact():
     from conftest import cfg as compose
 
-    from rfodg_jax.errors import ConfigError
-    from rfodg_jax.pipeline import Settings
+    from rfodg_jax.core.errors import ConfigError
+    from rfodg_jax.job.generate import Settings
 
     with pytest.raises(ConfigError, match="rigid_body has no terrain contact"):
         Settings.from_cfg(compose("physics.engine=rigid_body", "physics.terrain_contact=true"))

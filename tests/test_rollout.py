@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from conftest import BATCH, run_flights
 
-from rfodg_jax import quadrotor
-from rfodg_jax.controller import quat_to_rot
-from rfodg_jax.placement import PlacementConfig, place_flights
+from rfodg_jax.physics import vehicle as quadrotor
+from rfodg_jax.physics.controller import quat_to_rot
+from rfodg_jax.flights.placement import PlacementConfig, place_flights
 
 
 @pytest.fixture(scope="module")

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from conftest import BATCH, run_flights, sensor_config, sensor_suite
 
-from rfodg_jax import rollout
-from rfodg_jax.errors import ConfigError
-from rfodg_jax.heightfield import height_at, make_heightfield, ray_cast
-from rfodg_jax.placement import PlacementConfig, place_flights
+from rfodg_jax.physics import rollout
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.heightfield import height_at, make_heightfield, ray_cast
+from rfodg_jax.flights.placement import PlacementConfig, place_flights
 from rfodg_jax.sensors import barometer, gps, imu, lidar
 from rfodg_jax.sensors.suite import SuiteConfig
 from rfodg_jax.sensors.truth import Truth
-from rfodg_jax.trajectories import CIRCLE, Parametric, basis_from_normal
+from rfodg_jax.flights.parametric import CIRCLE, Parametric, basis_from_normal
 
 OFF = {f"{n}.noise": False for n in ("imu", "gps", "baro", "lidar")}
 PLACE = PlacementConfig(radius_m=(40.0, 120.0), clearance_m=(30.0, 50.0), margin_m=60.0)
@@ -43,7 +43,7 @@ def test_noise_free_imu_is_the_physics_truth(clean):
     np.testing.assert_allclose(w, rows["omega_radps"], atol=1e-6)
     # The physics' own acceleration: semi-implicit Euler's velocity update is exactly v' = v + dt·a.
     q = rows["quat_wxyz"][:-1]
-    from rfodg_jax.controller import quat_to_rot
+    from rfodg_jax.physics.controller import quat_to_rot
 
     R = jax.vmap(jax.vmap(quat_to_rot))(jnp.asarray(q))
     a_fd = (rows["vel_mps"][1:] - rows["vel_mps"][:-1]) * 200.0
@@ -174,7 +174,7 @@ def test_lidar_on_flat_terrain_and_tilted():
 
 def test_lidar_on_the_real_taif_dem(taif_dem):
     """gt_amsl − (range + lever)·cos(tilt) is the terrain height under the beam, to noise level."""
-    from rfodg_jax import terrain
+    from rfodg_jax.terrain import region as terrain
 
     hf = terrain.load_region(taif_dem).heightfield()
     cfg = lidar.LidarConfig.from_cfg(sensor_config().lidar)

@@ -18,7 +18,7 @@ JOB = ["trajectory.num_flights=2", "trajectory.duration_s=1", "render.enabled=fa
 
 
 def sweep(tmp_path, *args):
-    # the jobs share a persistent compilation cache (rfodg_jax.compile_cache), here a private one
+    # the jobs share a persistent compilation cache (rfodg_jax.job.compile_cache), here a private one
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "RFODG_XLA_CACHE": str(tmp_path / "xla")}
     r = subprocess.run([sys.executable, str(REPO / "scripts" / "generate.py"), "-m", *args, *JOB,
                         f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=tmp_path, env=env, capture_output=True,

@@ -6,9 +6,10 @@ import rasterio
 from conftest import hills, write_tif
 from rasterio.transform import from_origin
 
-from rfodg_jax import default_region, terrain
-from rfodg_jax.errors import TerrainError
-from rfodg_jax.heightfield import height_at
+from rfodg_jax.terrain import default_region
+from rfodg_jax.terrain import region as terrain
+from rfodg_jax.core.errors import TerrainError
+from rfodg_jax.core.heightfield import height_at
 
 
 def test_taif_heights_match_rasterio_sampling(taif_dem):

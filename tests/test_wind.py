@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from conftest import BATCH, TINY, cfg, run_flights
 
-from rfodg_jax import rollout
-from rfodg_jax import wind as W
-from rfodg_jax.placement import PlacementConfig, flight_keys, place_flights
+from rfodg_jax.physics import rollout
+from rfodg_jax.physics import wind as W
+from rfodg_jax.flights.placement import PlacementConfig, flight_keys, place_flights
 from rfodg_jax.sensors import barometer
 from rfodg_jax.sensors.truth import Truth
 
@@ -151,7 +151,7 @@ def test_windy_job_records_wind_per_flight_and_in_rows(tmp_path, default_region)
     import pyarrow.parquet as pq
 
     out = tmp_path / "windy"
-    from rfodg_jax.pipeline import generate
+    from rfodg_jax.job.generate import generate
 
     generate(cfg(*TINY, "environment=windy", "render.enabled=false", f"output.dir={out}"))
     m = json.loads((out / "manifest.json").read_text())

@@ -13,7 +13,7 @@ import sys
 
 from omegaconf import OmegaConf
 
-from rfodg_jax.errors import RfodgError
+from rfodg_jax.core.errors import RfodgError
 
 log = logging.getLogger("rfodg_jax")
 

@@ -4,15 +4,14 @@ read directly by ``rfodg-evaluate`` with ``key=value`` overrides."""
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from rfodg_jax.config_values import read_number
-from rfodg_jax.errors import ConfigError
+from rfodg_jax.core.config import CONF_PATH, read_number
+from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.evaluate.image_to_map import SiftConfig
 
-DEFAULTS_YAML = Path(__file__).resolve().parents[2] / "conf" / "evaluate" / "default.yaml"
+DEFAULTS_YAML = CONF_PATH / "evaluate" / "default.yaml"
 
 
 @dataclasses.dataclass(frozen=True)

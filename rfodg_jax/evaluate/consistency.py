@@ -16,10 +16,10 @@ import math
 
 import numpy as np
 
-from rfodg_jax.dataset import named_rows, sample_rows
+from rfodg_jax.dataset.reader import named_rows, sample_rows
 from rfodg_jax.evaluate.geometry import cast
 from rfodg_jax.evaluate.elevation import lidar_rows
-from rfodg_jax.poses import mount, sensor_poses
+from rfodg_jax.dataset.poses import mount, sensor_poses
 
 SENSOR_STAMPS = ("imu", "gps", "baro", "lidar")
 

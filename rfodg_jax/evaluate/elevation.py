@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rfodg_jax.dataset import sample_rows
-from rfodg_jax.poses import sensor_poses
+from rfodg_jax.dataset.reader import sample_rows
+from rfodg_jax.dataset.poses import sensor_poses
 from rfodg_jax.evaluate.raster import sample_bilinear
 
 
@@ -41,7 +41,7 @@ def lidar_rows(a: dict) -> np.ndarray:
 def profiles(a: dict, manifest: dict, world_frame, dem_path, dem_in_world: bool = False) -> dict:
     """Both profiles of one flight (NumPy columns ``a``) against the DEM at ``dem_path``.
 
-    ``world_frame`` is a :class:`rfodg_jax.geo.WorldFrame` (world x, y → WGS84 for the measured
+    ``world_frame`` is a :class:`rfodg_jax.terrain.world_frame.WorldFrame` (world x, y → WGS84 for the measured
     terrain point). The DEM is sampled by WGS84 position (any source CRS), or, with
     ``dem_in_world``, by world coordinates (a DEM in the world frame, such as region/dem.tif)."""
     rows = lidar_rows(a)

@@ -1,5 +1,5 @@
 """Rays for the checks, cast onto the dataset's own world-frame DEM (``region/dem.tif``, the
-surface the engine flew and rendered). Row poses and sensor mounts come from :mod:`rfodg_jax.poses`."""
+surface the engine flew and rendered). Row poses and sensor mounts come from :mod:`rfodg_jax.dataset.poses`."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import rasterio
 
-from rfodg_jax.heightfield import Heightfield, make_heightfield, ray_cast
+from rfodg_jax.core.heightfield import Heightfield, make_heightfield, ray_cast
 
 
 def world_heightfield(dem_tif) -> Heightfield:

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from rfodg_jax.missions import path as mpath
-from rfodg_jax.trajectories import KIND_IDS, Parametric, position
-from rfodg_jax.waypoint_path import stack_paths
+from rfodg_jax.flights.missions import path as mpath
+from rfodg_jax.flights.parametric import KIND_IDS, Parametric, position
+from rfodg_jax.flights.waypoint_path import stack_paths
 
 
 class PlanError(ValueError):

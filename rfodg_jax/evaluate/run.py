@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from rfodg_jax.dataset import Dataset, DatasetError, named_rows
+from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
 from rfodg_jax.evaluate import consistency, elevation, image_to_map, reference
 from rfodg_jax.evaluate.config import EvalConfig
 from rfodg_jax.evaluate.geometry import world_heightfield
 from rfodg_jax.evaluate.raster import RasterError
 from rfodg_jax.export.kml import kml_name, track_kml, write_kml
-from rfodg_jax.geo import WorldFrame
-from rfodg_jax.poses import sensor_poses
-from rfodg_jax.manifest import engine_info
-from rfodg_jax.writer import write_json_atomic
+from rfodg_jax.terrain.world_frame import WorldFrame
+from rfodg_jax.dataset.poses import sensor_poses
+from rfodg_jax.dataset.manifest import engine_info
+from rfodg_jax.dataset.shards import write_json_atomic
 
 
 # The paper's reported ranges (OS-RFODG, Tables 5 and 6), for the side-by-side tables.

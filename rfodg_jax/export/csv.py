@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pyarrow.csv as pacsv
 
-from rfodg_jax.columns import PAPER_COLUMNS
-from rfodg_jax.dataset import Dataset
+from rfodg_jax.dataset.columns import PAPER_COLUMNS
+from rfodg_jax.dataset.reader import Dataset
 
 
 def export_csv(ds: Dataset, out_dir, flight_ids=None) -> list[Path]:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rfodg_jax.dataset import Dataset, sample_rows
+from rfodg_jax.dataset.reader import Dataset, sample_rows
 
 KML_NS = "http://www.opengis.net/kml/2.2"
 

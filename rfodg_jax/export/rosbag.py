@@ -27,8 +27,8 @@ from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-from rfodg_jax.dataset import Dataset, DatasetError, sample_rows
-from rfodg_jax.poses import rotations
+from rfodg_jax.dataset.reader import Dataset, DatasetError, sample_rows
+from rfodg_jax.dataset.poses import rotations
 from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
 
 TYPESTORE = Stores.ROS2_HUMBLE

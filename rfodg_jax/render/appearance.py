@@ -16,8 +16,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.errors import ConfigError
-from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.pytree import pytree_dataclass
 
 # Each component's drawn parameters, named with the unit they are configured and recorded in
 # (to_internal converts them).

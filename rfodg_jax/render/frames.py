@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rfodg_jax.errors import OutputError
+from rfodg_jax.core.errors import OutputError
 
 
 def write_png_atomic(path: Path, image: np.ndarray, compression: int = 1) -> None:

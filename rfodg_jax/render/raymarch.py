@@ -4,7 +4,7 @@ For one frame (vmap for many): each pixel's ray leaves the optical centre along 
 the optical frame (x right, y down, z forward; the pixel's undistorted normalised coordinates with
 z = 1, so the ray parameter *is* the z-depth), is cut to the stretch that can meet terrain (between
 the DEM's lowest and highest points and inside the grid), marched and refined by
-:func:`rfodg_jax.heightfield.ray_cast`, and takes the bilinear orthophoto colour at its first hit,
+:func:`rfodg_jax.core.heightfield.ray_cast`, and takes the bilinear orthophoto colour at its first hit,
 so nearer terrain hides farther terrain. Rays that hit nothing (sky, off the map) get the sky
 colour and depth 0, the "no measurement" value of ROS 16-bit depth images.
 """
@@ -19,10 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.controller import quat_to_rot
-from rfodg_jax.errors import ConfigError
-from rfodg_jax.heightfield import Heightfield, height_at, ray_cast, slab_limits
-from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.physics.controller import quat_to_rot
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.heightfield import Heightfield, height_at, ray_cast, slab_limits
+from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render.texture import Texture, sample_rgb
 
@@ -31,7 +31,7 @@ MARCH_MODES = ("auto", "early_exit", "unrolled")
 
 
 def march_form(cfg: "RenderConfig") -> str:
-    """The ray-march loop form (:func:`rfodg_jax.heightfield.ray_cast`) for ``render.march``;
+    """The ray-march loop form (:func:`rfodg_jax.core.heightfield.ray_cast`) for ``render.march``;
     auto: ``early_exit`` on a CPU (a frame's rays stop marching once all have hit), ``unrolled``
     on a GPU (one fused pass per ray; a loop keeps every ray's state in device memory between
     turns). README: Performance has both measured."""

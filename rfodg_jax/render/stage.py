@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax import sharding
+from rfodg_jax.core import sharding
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render.frames import FrameWriter
 from rfodg_jax.render.raymarch import (Camera, RenderConfig, Scene, appearance_key, frame_key, render_frames)

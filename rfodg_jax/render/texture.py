@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.core.pytree import pytree_dataclass
 
 
 @pytree_dataclass
@@ -30,7 +30,7 @@ def make_texture(rgb_u8, x_left_m, y_top_m, res_m) -> Texture:
 
 
 def texture_of(region) -> Texture:
-    """The texture of a :class:`rfodg_jax.terrain.Region` (its orthophoto or shaded relief)."""
+    """The texture of a :class:`rfodg_jax.terrain.region.Region` (its orthophoto or shaded relief)."""
     g = region.ortho_grid
     return make_texture(region.ortho_rgb, g.x_left_m, g.y_top_m, g.res_m)
 

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from rfodg_jax.errors import ConfigError
+from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.sensors.mount import Mount
 
 LINK_TO_OPTICAL_RPY = (-math.pi / 2, 0.0, -math.pi / 2)

@@ -13,7 +13,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.errors import ConfigError
+from rfodg_jax.core.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)

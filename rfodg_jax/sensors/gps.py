@@ -16,8 +16,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.errors import ConfigError
-from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.mount import Mount
 from rfodg_jax.sensors.truth import Truth

@@ -1,7 +1,7 @@
 """Downward LiDAR range finder: exact ray intersection with the bilinear terrain surface.
 
 The beam leaves ``lidar_link`` along its −z axis (straight down for the default mount); its range
-is the first crossing with the surface h(x, y) found by :func:`rfodg_jax.heightfield.ray_cast`
+is the first crossing with the surface h(x, y) found by :func:`rfodg_jax.core.heightfield.ray_cast`
 (march + bisection), plus Gaussian noise. NaN where there is no return: nothing within
 [min_range_m, max_range_m], or the beam leaves the mapped region.
 """
@@ -14,9 +14,9 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.errors import ConfigError
-from rfodg_jax.heightfield import Heightfield, ray_cast
-from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.heightfield import Heightfield, ray_cast
+from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.mount import Mount
 from rfodg_jax.sensors.truth import Truth

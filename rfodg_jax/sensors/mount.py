@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from rfodg_jax.errors import ConfigError
+from rfodg_jax.core.errors import ConfigError
 
 
 def rpy_to_matrix(rpy) -> np.ndarray:

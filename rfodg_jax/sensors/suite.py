@@ -17,8 +17,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.heightfield import Heightfield
-from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.core.heightfield import Heightfield
+from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors import barometer, dropout, gps, imu, lidar
 from rfodg_jax.sensors.camera import CameraConfig
 from rfodg_jax.sensors.schedule import Clock

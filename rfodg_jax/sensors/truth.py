@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from rfodg_jax.controller import quat_to_rot
-from rfodg_jax.pytree import pytree_dataclass
+from rfodg_jax.physics.controller import quat_to_rot
+from rfodg_jax.core.pytree import pytree_dataclass
 
 GRAVITY_W = (0.0, 0.0, -9.81)  # m/s², world frame (z up), as in the MJCF
 

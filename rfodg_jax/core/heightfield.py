@@ -1,0 +1,171 @@
+"""Terrain height queries in JAX: the bilinear surface through the world-frame DEM grid.
+
+The grid is stored south-up (row 0 = southernmost row, as MuJoCo's hfield wants it): node (j, i)
+lies at world x = x0_m + i·dx_m, y = y0_m + j·dy_m and has height z_m[j, i] (metres AMSL).
+Grid nodes are the DEM's pixel centres. Everything here is a pure function of arrays, usable
+inside jit and vmap.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfodg_jax.core.pytree import pytree_dataclass
+
+
+@pytree_dataclass
+class Heightfield:
+    """World-frame terrain grid. z_m: (ny, nx) float32 metres AMSL, south-up."""
+
+    z_m: jnp.ndarray
+    x0_m: jnp.ndarray  # world x of column 0 (west-most pixel centre)
+    y0_m: jnp.ndarray  # world y of row 0 (south-most pixel centre)
+    dx_m: jnp.ndarray
+    dy_m: jnp.ndarray
+    # (ny-1, nx-1, 4): each cell's corner heights z[j,i], z[j,i+1], z[j+1,i], z[j+1,i+1], so a
+    # query gathers one 16-byte record instead of four scattered values (≈2× faster ray marches)
+    cells_m: jnp.ndarray
+
+    @property
+    def shape(self):
+        return self.z_m.shape
+
+    def bounds_m(self):
+        """(xmin, ymin, xmax, ymax) of the grid nodes, host floats."""
+        ny, nx = self.z_m.shape
+        x0, y0 = float(self.x0_m), float(self.y0_m)
+        return (x0, y0, x0 + (nx - 1) * float(self.dx_m), y0 + (ny - 1) * float(self.dy_m))
+
+
+def make_heightfield(z_south_up_m, x0_m, y0_m, dx_m, dy_m) -> Heightfield:
+    f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    z = np.asarray(z_south_up_m, np.float32)
+    cells = np.stack([z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]], -1)
+    return Heightfield(f32(z), f32(x0_m), f32(y0_m), f32(dx_m), f32(dy_m), f32(cells))
+
+
+def height_at(hf: Heightfield, x_m, y_m):
+    """Bilinear terrain height (m AMSL) at world (x_m, y_m); any broadcastable shapes.
+
+    Points outside the grid take the height of the nearest edge (the terrain is extended flat);
+    use :func:`inside` to tell them apart.
+    """
+    ny, nx = hf.z_m.shape
+    u = jnp.clip((x_m - hf.x0_m) / hf.dx_m, 0.0, nx - 1.0)
+    v = jnp.clip((y_m - hf.y0_m) / hf.dy_m, 0.0, ny - 1.0)
+    i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, nx - 2)
+    j0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, ny - 2)
+    fu = u - i0
+    fv = v - j0
+    c = hf.cells_m[j0, i0]
+    z00, z01, z10, z11 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
+    return (z00 * (1 - fu) + z01 * fu) * (1 - fv) + (z10 * (1 - fu) + z11 * fu) * fv
+
+
+def inside(hf: Heightfield, x_m, y_m, margin_m=0.0):
+    """True where (x_m, y_m) lies inside the grid by at least ``margin_m``."""
+    ny, nx = hf.z_m.shape
+    x1 = hf.x0_m + (nx - 1) * hf.dx_m
+    y1 = hf.y0_m + (ny - 1) * hf.dy_m
+    return (
+        (x_m >= hf.x0_m + margin_m) & (x_m <= x1 - margin_m) & (y_m >= hf.y0_m + margin_m) & (y_m <= y1 - margin_m)
+    )
+
+
+MARCH_FORMS = ("vector", "early_exit", "unrolled")
+
+
+def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 128, n_refine: int = 24,
+             march: str = "vector"):
+    """Ray parameter t of the first intersection of origin_m + t·direction with the bilinear
+    terrain surface, for t in [t_min, t_max] (t is in units of |direction|: metres for a unit
+    direction, z-depth for a camera ray whose optical-z component is 1).
+
+    The ray is sampled at ``n_steps`` even steps over [t_min, t_max] for the first sample at or below
+    the surface, then the crossing in that step is refined by bisection (``n_refine`` halvings) and
+    a last linear interpolation of the gap. A ray can miss only a feature thinner than one step
+    along it. ``march`` is the loop form, the same result each way:
+
+    * ``vector``: all samples as one array, then the first below (one ray, many samples: the LiDAR);
+    * ``early_exit``: a while loop that stops as soon as every ray of a vmapped batch has hit;
+    * ``unrolled``: a straight line of samples, which XLA fuses into one pass over a batch of rays
+      with each ray's state in registers (the renderer's many rays).
+
+    MJX's own ray has no heightfield case, hence this. Returns (t, hit): t is NaN where the ray
+    finds no terrain inside the grid within the limits (open sky, leaving the mapped region, or
+    starting under the surface). For one ray; vmap for many.
+    """
+    if march not in MARCH_FORMS:
+        raise ValueError(f"march must be one of {MARCH_FORMS}, got {march!r}")
+    origin_m = jnp.asarray(origin_m, jnp.float32)
+    direction = jnp.asarray(direction, jnp.float32)
+    t_min = jnp.asarray(t_min, jnp.float32)
+    t_max = jnp.asarray(t_max, jnp.float32)
+    step = (t_max - t_min) / (n_steps - 1)
+
+    # Kept as one 3-vector: with the components split apart, XLA on the CPU (jaxlib 0.10.2)
+    # returned NaN for 12 % of tilted LiDAR beams over the Taif DEM in the jitted sensor, though
+    # the same rays cast alone, or with ray_cast's outputs also returned, hit.
+    def gap(t):
+        p = origin_m + t * direction
+        return p[2] - height_at(hf, p[0], p[1])
+
+    starts_below = gap(t_min) <= 0.0
+
+    if march == "early_exit":
+        def more(c):
+            i, found = c
+            return (i < n_steps) & ~found
+
+        def march_(c):
+            i, _ = c
+            return i + 1, gap(t_min + i.astype(jnp.float32) * step) <= 0.0
+
+        i, found = jax.lax.while_loop(more, march_, (jnp.int32(1), starts_below))
+        k = i - 1
+    elif march == "unrolled":
+        # The first sample below as a running minimum: each sample's test is independent of the
+        # others and k is used once per turn, so the chain stays linear when XLA fuses it.
+        k = jnp.where(starts_below, 0, n_steps)  # n_steps: no sample below
+        for i in range(1, n_steps):
+            k = jnp.minimum(k, jnp.where(gap(t_min + i * step) <= 0.0, i, n_steps))
+        found = k < n_steps
+    else:
+        under = jax.vmap(gap)(t_min + jnp.arange(n_steps, dtype=jnp.float32) * step) <= 0.0
+        found = jnp.any(under)
+        k = jnp.argmax(under)
+    hi = t_min + k.astype(jnp.float32) * step  # first sample at or below the surface
+    lo = jnp.maximum(hi - step, t_min)
+
+    def bisect(_, lh):
+        lo, hi = lh
+        mid = 0.5 * (lo + hi)
+        b = gap(mid) <= 0.0
+        return jnp.where(b, lo, mid), jnp.where(b, mid, hi)
+
+    # A loop, never unrolled: unrolled, each halving uses lo and hi twice and XLA's fusion, which
+    # recomputes a cheap producer for each consumer, makes that 2^n_refine times the work.
+    lo, hi = jax.lax.fori_loop(0, n_refine, bisect, (lo, hi))
+    glo, ghi = gap(lo), gap(hi)
+    t = jnp.where(ghi != glo, lo + (hi - lo) * glo / (glo - ghi), hi)
+    p = origin_m + t * direction
+    ok = found & ~starts_below & (t_max > t_min) & inside(hf, p[0], p[1])
+    return jnp.where(ok, t, jnp.nan), ok
+
+
+def slab_limits(z_lo_m, z_hi_m, bounds_m, origin_m, direction, t_max):
+    """[t_lo, t_hi] of the part of a ray that can meet terrain lying between heights z_lo_m and
+    z_hi_m inside the box bounds_m = (xmin, ymin, xmax, ymax), cut to [0, t_max]. Marching only
+    this stretch spends the samples where a hit is possible (t_lo ≥ t_hi: the ray cannot hit).
+    """
+    inf = jnp.float32(jnp.inf)
+    lo_b = jnp.stack([bounds_m[0], bounds_m[1], z_lo_m])
+    hi_b = jnp.stack([bounds_m[2], bounds_m[3], z_hi_m])
+    safe = jnp.where(direction == 0.0, 1.0, direction)
+    ta, tb = (lo_b - origin_m) / safe, (hi_b - origin_m) / safe
+    inside_axis = (origin_m >= lo_b) & (origin_m <= hi_b)
+    near = jnp.where(direction == 0.0, jnp.where(inside_axis, -inf, inf), jnp.minimum(ta, tb))
+    far = jnp.where(direction == 0.0, jnp.where(inside_axis, inf, -inf), jnp.maximum(ta, tb))
+    return jnp.maximum(jnp.max(near), 0.0), jnp.minimum(jnp.min(far), t_max)

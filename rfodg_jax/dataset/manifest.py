@@ -1,0 +1,78 @@
+"""manifest.json: what makes a dataset describe itself (DESIGN.md lists the keys)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+import rfodg_jax
+from rfodg_jax.flights.parametric import KIND_NAMES
+
+FORMAT_VERSION = "1.0"
+# Settings that say where and how a dataset is written, not what it contains.
+_NOT_CONTENT = {"output": {"dir", "overwrite", "progress", "sweep_flight_id_stride", "shard_workers"}}
+_NOT_CONTENT_GROUPS = {"evaluate"}  # how a dataset is evaluated afterwards
+
+
+def engine_info() -> dict:
+    here = Path(__file__).resolve().parent
+    rev = "unknown"
+    try:
+        out = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        if out.returncode == 0:
+            rev = out.stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            if dirty:
+                rev += "-dirty"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"name": "rfodg-jax", "version": rfodg_jax.__version__, "git_revision": rev}
+
+
+def content_config(cfg: dict) -> dict:
+    out = json.loads(json.dumps(cfg))
+    for group in _NOT_CONTENT_GROUPS:
+        out.pop(group, None)
+    for group, keys in _NOT_CONTENT.items():
+        for k in keys:
+            out.get(group, {}).pop(k, None)
+    return out
+
+
+def fingerprint(cfg: dict) -> str:
+    """sha256 of the content-defining config and the engine version: equal fingerprints mean
+    the same rows."""
+    blob = json.dumps({"config": content_config(cfg), "version": rfodg_jax.__version__,
+                       "format": FORMAT_VERSION}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _vec(a) -> list:
+    return [float(x) for x in np.asarray(a, np.float64).ravel()]
+
+
+def flight_record(i: int, flight_id: int, seed: int, trajs, info, duration_s: float) -> dict:
+    """Per-flight trajectory record; the reference is the paper's equation with these values."""
+    return {
+        "flight_id": int(flight_id),
+        "type": KIND_NAMES[int(trajs.kind[i])],
+        "center": _vec(trajs.center_m[i]),
+        "normal": _vec(trajs.normal[i]),
+        "v1": _vec(trajs.v1[i]),
+        "v2": _vec(trajs.v2[i]),
+        "radius": float(trajs.radius_m[i]),
+        "omega": float(trajs.omega_radps[i]),
+        "duration": float(duration_s),
+        "speed_mps": float(info["speed_mps"][i]),
+        "tilt_deg": float(np.degrees(info["tilt_rad"][i])),
+        "heading_deg": float(np.degrees(info["heading_rad"][i])),
+        "clearance_m": float(info["clearance_m"][i]),
+        "planned_min_agl_m": float(info["min_agl_m"][i]),
+        "planned_mean_agl_m": float(info["mean_agl_m"][i]),
+        "seed": {"seed": int(seed), "flight_id": int(flight_id), "key": "jax.random.fold_in(PRNGKey(seed), flight_id)"},
+    }

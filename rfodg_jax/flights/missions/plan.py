@@ -1,0 +1,220 @@
+"""A mission file → the flights of a batch: altitudes resolved against the DEM, bounds checked
+(or the mission relocated), per-flight randomisation, smooth references, manifest records.
+
+Altitude references (QGroundControl AltitudeMode / MAV_FRAME): *relative* is above the home
+position's ground (the DEM under home), *AMSL* is taken as is, *terrain* is above the DEM under the
+waypoint. The flight starts in the air at the takeoff waypoint (or the first waypoint), hovering;
+a land (or return-to-launch) ends it ``land_agl_m`` above the ground at the landing point — the
+engine does not simulate ground contact at take-off and touch-down. Missions outside the loaded DEM
+are refused with both bounds, unless ``relocate`` moves them: the mission keeps its shape (metres
+east/north of its home, via a transverse Mercator at the home) with its home placed at the region
+centre (or ``relocate_to_m``); AMSL altitudes keep their height above home.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+from pyproj import Transformer
+
+from rfodg_jax.core.config import read_number, read_range
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.heightfield import height_at
+from rfodg_jax.flights.missions import path as mpath
+from rfodg_jax.flights.missions.read import AMSL, RELATIVE, MissionError, read_mission
+from rfodg_jax.flights.placement import flight_key
+from rfodg_jax.flights.waypoint_path import stack_paths
+
+
+@dataclasses.dataclass(frozen=True)
+class MissionConfig:
+    file: str | tuple  # one file, or several: flight i flies file[i % len(file)]
+    relocate: bool = False
+    relocate_to_m: tuple | None = None
+    offset_m: float = 0.0
+    rotate_deg: tuple = (0.0, 0.0)
+    speed_scale: tuple = (1.0, 1.0)
+    altitude_offset_m: tuple = (0.0, 0.0)
+    speed_mps: float | None = None
+    loiter_unlimited_s: float = 30.0
+    land_agl_m: float = 3.0
+    stop_s: float = 2.0
+    margin_m: float = 20.0
+    max_speed_mps: float = 12.0
+    max_accel_mps2: float = 4.0
+
+    @property
+    def files(self) -> tuple:
+        return (self.file,) if isinstance(self.file, str) else tuple(self.file)
+
+    @classmethod
+    def from_cfg(cls, c) -> "MissionConfig":
+        if c is None or not c.get("file"):
+            raise ConfigError("trajectory=mission needs mission.file (a QGroundControl .plan, .kml or .csv)")
+
+        def rng(name):
+            return read_range(c, name, getattr(cls, name), "mission")
+
+        def pos(name, allow_zero=False):
+            return read_number(c, name, getattr(cls, name), "mission", positive=not allow_zero)
+
+        scale = rng("speed_scale")
+        if scale[0] <= 0:
+            raise ConfigError(f"mission.speed_scale must be > 0, got {list(scale)}")
+        to = c.get("relocate_to_m")
+        if to is not None:
+            to = tuple(float(v) for v in to)
+            if len(to) != 2:
+                raise ConfigError("mission.relocate_to_m must be [x, y] in the world frame, m")
+        spd = c.get("speed_mps")
+        f = c.file
+        files = tuple(str(x) for x in f) if not isinstance(f, str) else str(f)
+        return cls(file=files, relocate=bool(c.get("relocate", False)), relocate_to_m=to,
+                   offset_m=pos("offset_m", True), rotate_deg=rng("rotate_deg"), speed_scale=scale,
+                   altitude_offset_m=rng("altitude_offset_m"), speed_mps=None if spd is None else pos("speed_mps"),
+                   loiter_unlimited_s=pos("loiter_unlimited_s", True), land_agl_m=pos("land_agl_m"),
+                   stop_s=pos("stop_s", True), margin_m=pos("margin_m", True), max_speed_mps=pos("max_speed_mps"),
+                   max_accel_mps2=pos("max_accel_mps2"))
+
+
+def _h(hf, x, y):
+    return np.asarray(height_at(hf, np.asarray(x, np.float32), np.asarray(y, np.float32)), np.float64)
+
+
+def _local_en(lat0, lon0, lat, lon):
+    """Metres east / north of (lat0, lon0) in a transverse Mercator centred there."""
+    tr = Transformer.from_crs("EPSG:4326", f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84",
+                              always_xy=True)
+    e, n = tr.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
+    return np.asarray(e), np.asarray(n)
+
+
+def plan_flights(mc: MissionConfig, region, seed: int, flight_ids):
+    """Returns (WaypointPath batch as NumPy, info {mean_agl_m, min_agl_m}, durations (n,), records,
+    mission block). With several files, flight i flies file i mod n (many missions in one batch)."""
+    files = mc.files
+    ids = np.asarray(flight_ids, np.int64)
+    parts = [_plan_file(dataclasses.replace(mc, file=f), region, seed, ids[k::len(files)]) for k, f in enumerate(files)]
+    order = np.argsort(np.concatenate([np.arange(len(ids))[k::len(files)] for k in range(len(files))]), kind="stable")
+    paths = [p for part in parts for p in part[0]]
+    recs = [r for part in parts for r in part[2]]
+    paths, recs = [paths[i] for i in order], [recs[i] for i in order]
+    info = {k: np.concatenate([part[1][k] for part in parts])[order] for k in ("mean_agl_m", "min_agl_m")}
+    blocks = [part[3] for part in parts]
+    block = blocks[0] if len(blocks) == 1 else {"files": blocks, "warnings": [w for b in blocks for w in b["warnings"]]}
+    if len(blocks) > 1:
+        block["file"] = [b["file"] for b in blocks]
+    return stack_paths(paths), info, np.asarray([p["duration_s"] for p in paths]), recs, block
+
+
+def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
+    m = read_mission(mc.file, mc.loiter_unlimited_s)
+    hf = region.heightfield()
+    frame = region.frame
+    wps = m.waypoints
+    # Home: the plan's, else the first waypoint with a position.
+    first = next(w for w in wps if not math.isnan(w.lat_deg))
+    home_lat = m.home_lat_deg if m.home_lat_deg is not None else first.lat_deg
+    home_lon = m.home_lon_deg if m.home_lon_deg is not None else first.lon_deg
+    lat = np.array([home_lat if (math.isnan(w.lat_deg) and w.kind == "takeoff") else w.lat_deg for w in wps])
+    lon = np.array([home_lon if (math.isnan(w.lon_deg) and w.kind == "takeoff") else w.lon_deg for w in wps])
+    x0, y0, x1, y1 = hf.bounds_m()
+    if mc.relocate:
+        e, n = _local_en(home_lat, home_lon, lat, lon)
+        cx, cy = mc.relocate_to_m if mc.relocate_to_m is not None else ((x0 + x1) / 2, (y0 + y1) / 2)
+        hx, hy = cx, cy
+    else:
+        hx, hy = (float(v) for v in frame.from_wgs84(home_lon, home_lat))
+        wx, wy = frame.from_wgs84(np.nan_to_num(lon, nan=home_lon), np.nan_to_num(lat, nan=home_lat))
+        e, n = wx - hx, wy - hy
+    e = np.where(np.isnan(lat), np.nan, e)
+    n = np.where(np.isnan(lat), np.nan, n)
+
+    speed0 = mc.speed_mps or m.speed_mps or 5.0
+    paths, recs, mean_agl, min_agl = [], [], [], []
+    for fid in np.asarray(flight_ids, np.int64):
+        k = jax.random.split(jax.random.fold_in(flight_key(seed, int(fid)), 0x3155), 5)
+        u = [float(jax.random.uniform(kk)) for kk in k]
+        rot = math.radians(mc.rotate_deg[0] + u[0] * (mc.rotate_deg[1] - mc.rotate_deg[0]))
+        scale = mc.speed_scale[0] + u[1] * (mc.speed_scale[1] - mc.speed_scale[0])
+        r, a = mc.offset_m * math.sqrt(u[2]), 2 * math.pi * u[3]
+        dalt = mc.altitude_offset_m[0] + u[4] * (mc.altitude_offset_m[1] - mc.altitude_offset_m[0])
+        ox, oy = r * math.cos(a), r * math.sin(a)
+        c, s = math.cos(rot), math.sin(rot)
+        hx_f, hy_f = hx + ox, hy + oy
+        home_ground = float(_h(hf, hx_f, hy_f))
+        plan_home_amsl = m.home_amsl_m if m.home_amsl_m is not None else home_ground
+        amsl_shift = home_ground - plan_home_amsl if mc.relocate else 0.0
+        pts, holds, speeds, kinds = [], [], [], []
+        cur_speed = speed0
+        for i, w in enumerate(wps):
+            if w.speed_mps:
+                cur_speed = w.speed_mps
+            if w.kind == "rtl" or (math.isnan(e[i]) and w.kind == "land"):
+                px, py = (hx_f, hy_f) if w.kind == "rtl" else (pts[-1][0], pts[-1][1])
+            else:
+                px, py = hx_f + c * e[i] - s * n[i], hy_f + s * e[i] + c * n[i]
+            if w.kind == "rtl":
+                pz = pts[-1][2] if pts else home_ground + 30.0
+            elif w.alt_ref == RELATIVE:
+                pz = home_ground + w.alt_m
+            elif w.alt_ref == AMSL:
+                pz = w.alt_m + amsl_shift
+            else:
+                pz = float(_h(hf, px, py)) + w.alt_m
+            pz += dalt
+            if w.kind in ("land", "rtl"):
+                if w.kind == "land" and pts:
+                    pts.append((px, py, pts[-1][2]))  # fly there at the current height, then descend
+                    holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("waypoint")
+                if w.kind == "rtl" and pts:
+                    pts.append((px, py, pz))
+                    holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("rtl")
+                pz = float(_h(hf, px, py)) + mc.land_agl_m
+            pts.append((px, py, pz))
+            holds.append(w.hold_s)
+            speeds.append((cur_speed if w.kind not in ("land", "rtl") else min(cur_speed, 1.5)) * scale)
+            kinds.append(w.kind)
+            if w.kind in ("land", "rtl"):
+                break  # the flight ends on the ground's doorstep
+        P = np.asarray(pts)
+        pad = mc.margin_m
+        out = (P[:, 0] < x0 + pad) | (P[:, 0] > x1 - pad) | (P[:, 1] < y0 + pad) | (P[:, 1] > y1 - pad)
+        if out.any():
+            lon_m, lat_m = frame.to_wgs84(P[:, 0], P[:, 1]) if mc.relocate else (lon, lat)
+            rb = region.bounds_wgs84()
+            raise MissionError(
+                f"{m.source}: flight {int(fid)} leaves the loaded DEM ({int(out.sum())} of {len(P)} waypoints outside, "
+                f"margin {pad:g} m): mission spans lon {np.nanmin(lon_m):.5f}..{np.nanmax(lon_m):.5f}, lat "
+                f"{np.nanmin(lat_m):.5f}..{np.nanmax(lat_m):.5f}; the DEM covers lon {rb[0]:.5f}..{rb[2]:.5f}, lat "
+                f"{rb[1]:.5f}..{rb[3]:.5f}. Load a DEM that covers it, or set mission.relocate=true to fly it over "
+                "this region's centre")
+        try:
+            p = mpath.build_path(P, holds, speeds, mc.max_speed_mps, mc.max_accel_mps2, mc.stop_s)
+        except ValueError as err:
+            raise MissionError(f"{m.source}: {err}") from None
+        ts = np.linspace(0, p["duration_s"], max(100, int(p["duration_s"] * 2)))
+        q = mpath.evaluate(p["breaks_s"], p["coef_m"], ts)
+        agl = q[:, 2] - _h(hf, q[:, 0], q[:, 1])
+        mean_agl.append(float(agl.mean()))
+        min_agl.append(float(agl.min()))
+        paths.append(p)
+        lon_w, lat_w = frame.to_wgs84(P[:, 0], P[:, 1])
+        recs.append({
+            "type": "mission", "mission_file": m.source, "duration": p["duration_s"],
+            "waypoints_world": [[float(v) for v in row] for row in P],  # unrounded: the reference rebuilds exactly
+            "waypoints_wgs84": [[float(a), float(b), round(float(z), 3)] for a, b, z in zip(lon_w, lat_w, P[:, 2])],
+            "waypoint_kinds": kinds, "holds_s": [float(h) for h in holds], "speeds_mps": [float(v) for v in speeds],
+            "peak_speed_mps": p["peak_speed_mps"], "peak_accel_mps2": p["peak_accel_mps2"],
+            "offset_m": [ox, oy], "rotation_deg": math.degrees(rot), "speed_scale": scale, "altitude_offset_m": dalt,
+            "planned_min_agl_m": min_agl[-1], "planned_mean_agl_m": mean_agl[-1],
+            "reference": "piecewise polynomial (quintic position, cubic yaw) through the waypoints; see README: Missions",
+            "seed": {"seed": int(seed), "flight_id": int(fid), "key": "jax.random.fold_in(PRNGKey(seed), flight_id)"},
+        })
+    info = {"mean_agl_m": np.asarray(mean_agl), "min_agl_m": np.asarray(min_agl)}
+    block = {"file": m.source, "relocated": mc.relocate, "home_world_m": [hx, hy], "warnings": m.warnings,
+             "plan_home_wgs84": [home_lon, home_lat, m.home_amsl_m], "config": dataclasses.asdict(mc)}
+    return paths, info, recs, block

@@ -1,0 +1,56 @@
+"""Console entry points. ``rfodg-generate`` / ``python scripts/generate.py`` run the main job."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from rfodg_jax.core.config import CONF_PATH
+
+CONF_DIR = str(CONF_PATH)
+log = logging.getLogger("rfodg_jax")
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def main(cfg: DictConfig) -> None:
+    # Libraries (JAX, MJX) chat at INFO on the root logger; keep their warnings, show our progress.
+    logging.getLogger().setLevel(logging.WARNING)
+    log.setLevel(logging.INFO)
+    from rfodg_jax.job import compile_cache
+    from rfodg_jax.terrain import default_region
+    from rfodg_jax.core.errors import RfodgError
+    from rfodg_jax.job.generate import generate
+
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    hc = HydraConfig.get()
+    compile_cache.enable(default_region.cache_dir((cfg.get("terrain") or {}).get("cache_dir")).parent)
+    try:
+        sweep = None
+        if hc.mode == RunMode.MULTIRUN:
+            from rfodg_jax.job import sweep as sweep_mod
+
+            sweep = sweep_mod.prepare_job(cfg, hc)
+        out = generate(cfg, sweep=sweep)
+        print(f"dataset written to {out}")
+        if sweep is not None:
+            sweep_mod.write_index(sweep["sweep_dir"])
+        ev = cfg.get("evaluate")
+        if ev is not None and ev.get("after_generate"):
+            from rfodg_jax.evaluate.cli import run_and_report
+            from rfodg_jax.evaluate.config import EvalConfig
+
+            status = run_and_report(out, EvalConfig.from_cfg(ev))
+            if status:
+                sys.exit(status)
+    except RfodgError as e:
+        print(f"rfodg-generate: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

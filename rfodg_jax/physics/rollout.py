@@ -1,0 +1,160 @@
+"""Batched flight simulation: MJX physics under the tracking controller, scanned over time.
+
+Written for one flight (:func:`flight_step`, :func:`init_flight`) and ``vmap``ped over flights; a
+time chunk of rows is one ``lax.scan`` (rows) of a ``fori_loop`` (physics steps per row), jitted
+once and reused for every chunk and every batch of the same size, so memory is bounded by
+(batch × chunk rows), not by the dataset.
+
+Row r holds the state at t = r / row_rate_hz (row 0 is the initial state). A flight whose
+collision sphere touches the terrain is marked crashed from that physics step on: its motors stop;
+with MJX terrain contact the physics goes on (it lies on the ground), with the height-query crash
+check the body is frozen where it touched (nothing else would hold it up).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from rfodg_jax.physics._mjx import mjx
+
+from rfodg_jax.physics.controller import ControllerParams, control, desired_attitude, feedforward_force, quat_to_rot, rot_to_quat
+from rfodg_jax.physics.engines import rigid_body
+from rfodg_jax.core.heightfield import Heightfield, height_at
+from rfodg_jax.core.pytree import pytree_dataclass
+from rfodg_jax.sensors import suite
+from rfodg_jax.physics import wind as wind_mod
+from rfodg_jax.flights.parametric import reference
+from rfodg_jax.physics.wind import WindConfig
+
+
+def _engine_timestep_s(model):
+    return model.timestep_s if isinstance(model, rigid_body.RigidBodyModel) else model.opt.timestep
+
+
+def _engine_make_data(model):
+    return rigid_body.make_data(model) if isinstance(model, rigid_body.RigidBodyModel) else mjx.make_data(model)
+
+
+def _engine_step(model, d):
+    """One physics step: MJX, or the closed-form rigid body (physics.engine=rigid_body)."""
+    return rigid_body.step(model, d) if isinstance(model, rigid_body.RigidBodyModel) else mjx.step(model, d)
+
+
+@pytree_dataclass
+class FlightState:
+    data: mjx.Data | rigid_body.RigidBodyData
+    crashed: jnp.ndarray  # bool
+    crash_time_s: jnp.ndarray  # float32, NaN until the first touch
+    sensors: suite.SuiteState
+    wind: wind_mod.WindState | None = None  # None: still air
+
+
+def init_flight(model: mjx.Model, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj, flight_key,
+                wind_cfg: WindConfig = WindConfig()) -> FlightState:
+    """A flight on its reference at t = 0: position, velocity, attitude and body rates of the
+    reference, motors already at their feed-forward thrusts (no start-up transient)."""
+    ref = reference(traj, jnp.float32(0.0))
+    Rd, Wd = desired_attitude(cp, ref, feedforward_force(cp, ref))
+    d = _engine_make_data(model)
+    qpos = d.qpos.at[0:3].set(ref.p_m).at[3:7].set(rot_to_quat(Rd))
+    qvel = d.qvel.at[0:3].set(ref.v_mps).at[3:6].set(Wd)
+    u0 = control(cp, ref, ref.p_m, rot_to_quat(Rd), ref.v_mps, Wd)
+    act = u0[: model.na] if model.na else d.act
+    d = d.replace(qpos=qpos, qvel=qvel, ctrl=u0, act=act)
+    wind = wind_mod.draw(wind_cfg, jax.random.fold_in(flight_key, WIND_DOMAIN)) if wind_cfg.enabled else None
+    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32), suite.init(sensors_cfg, flight_key), wind)
+
+
+WIND_DOMAIN = 0x57D
+
+
+@functools.partial(jax.jit, static_argnames=("wind_cfg",))
+def draw_winds(wind_cfg: WindConfig, flight_keys) -> wind_mod.WindParams:
+    """The wind parameters init_flight draws for each flight (batched)."""
+    return jax.vmap(lambda k: wind_mod.draw(wind_cfg, jax.random.fold_in(k, WIND_DOMAIN)).params)(flight_keys)
+
+
+def euler_zyx(R):
+    """(roll, pitch, yaw) in rad, Z-Y-X intrinsic, of a body→world rotation matrix."""
+    roll = jnp.arctan2(R[2, 1], R[2, 2])
+    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(R[1, 0], R[0, 0])
+    return jnp.stack([roll, pitch, yaw])
+
+
+def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj,
+                state: FlightState, step_index, terrain_contact: bool, collision_radius_m, touch_tolerance_m,
+                wind_cfg: WindConfig = WindConfig()):
+    """Advance one flight by one physics step from t = step_index · dt.
+
+    Returns (state at t + dt, the row of quantities at t: truth at t and every sensor's latest
+    sample with a stamp ≤ t)."""
+    dt = _engine_timestep_s(model)
+    t = step_index.astype(jnp.float32) * dt
+    d = state.data
+    ref = reference(traj, t)
+    u = control(cp, ref, d.qpos[0:3], d.qpos[3:7], d.qvel[0:3], d.qvel[3:6])
+    u = jnp.where(state.crashed, 0.0, u)
+    wind_state, wind_w = state.wind, jnp.zeros(3, jnp.float32)
+    if wind_cfg.enabled:  # the air-relative velocity's drag, as an applied force at the CoM (world frame)
+        wind_state, wind_w = wind_mod.step(wind_cfg, state.wind, step_index, dt, t, d.qpos[0:3], d.qvel[0:3],
+                                           height_at(hf, d.qpos[0], d.qpos[1]))
+        force = jnp.where(state.crashed, 0.0, wind_mod.drag_force_w(wind_cfg, d.qvel[0:3], wind_w))
+        d = d.replace(xfrc_applied=d.xfrc_applied.at[1, 0:3].set(force))
+    new = _engine_step(model, d.replace(ctrl=u))
+    qacc = new.qacc  # accelerations at t, from the forward dynamics the step integrated
+    if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
+        new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos),
+                          qvel=jnp.where(state.crashed, 0.0, new.qvel))
+        qacc = jnp.where(state.crashed, 0.0, qacc)
+    ground = height_at(hf, new.qpos[0], new.qpos[1])
+    touch = new.qpos[2] - collision_radius_m <= ground + touch_tolerance_m
+    newly = touch & ~state.crashed
+    if not terrain_contact:
+        new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
+    crash_time = jnp.where(newly, t + dt, state.crash_time_s)
+    sensors = suite.step(sensors_cfg, hf, state.sensors, step_index, d.qpos, d.qvel, new.qpos, new.qvel, qacc,
+                         wind_w if wind_cfg.enabled else None)
+
+    R = quat_to_rot(d.qpos[3:7])
+    row = {
+        "pos_m": d.qpos[0:3],
+        "quat_wxyz": d.qpos[3:7],
+        "vel_mps": d.qvel[0:3],  # free joint: linear velocity in the world frame
+        "omega_radps": d.qvel[3:6],  # free joint: angular velocity in the body frame
+        "rpy_rad": euler_zyx(R),
+        "terrain_m": height_at(hf, d.qpos[0], d.qpos[1]),
+        "crashed": state.crashed,
+        "ref_pos_m": ref.p_m,
+        "wind_mps": wind_w,
+        **suite.row(sensors_cfg, sensors, d.qpos, d.qvel, qacc),
+    }
+    return FlightState(new, state.crashed | touch, crash_time, sensors, wind_state), row
+
+
+@functools.partial(jax.jit, static_argnames=("n_rows", "substeps", "terrain_contact", "sensors_cfg", "wind_cfg"))
+def simulate_chunk(model, hf, cp, trajs, states, row0, *, n_rows: int, substeps: int, terrain_contact: bool,
+                   sensors_cfg: suite.SuiteConfig, collision_radius_m, touch_tolerance_m,
+                   wind_cfg: WindConfig = WindConfig()):
+    """Simulate ``n_rows`` rows of a batch from row ``row0``.
+
+    Returns (states, rows) with rows[name] shaped (n_rows, batch, ...)."""
+    step = functools.partial(flight_step, model, hf, cp, sensors_cfg, terrain_contact=terrain_contact,
+                             collision_radius_m=collision_radius_m, touch_tolerance_m=touch_tolerance_m,
+                             wind_cfg=wind_cfg)
+    vstep = jax.vmap(step, in_axes=(0, 0, None))
+
+    def one_row(states, r):
+        k0 = r * substeps
+        states, rows = vstep(trajs, states, k0)  # the row's own step records the row
+        states = jax.lax.fori_loop(1, substeps, lambda i, s: vstep(trajs, s, k0 + i)[0], states)
+        return states, rows
+
+    return jax.lax.scan(one_row, states, row0 + jnp.arange(n_rows, dtype=jnp.int32))
+
+
+@functools.partial(jax.jit, static_argnames=("sensors_cfg", "wind_cfg"))
+def init_flights(model, cp, sensors_cfg, trajs, flight_keys, wind_cfg: WindConfig = WindConfig()):
+    return jax.vmap(lambda tr, k: init_flight(model, cp, sensors_cfg, tr, k, wind_cfg))(trajs, flight_keys)

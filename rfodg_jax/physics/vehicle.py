@@ -1,0 +1,138 @@
+"""The vehicle: a generic quadrotor in MJCF over an MJX heightfield of the world-frame DEM.
+
+Body frame ``base_link`` is FLU (x forward, y left, z up). Four rotors in an X layout, numbered as
+PX4 does (0 front-right, 1 rear-left, 2 front-left, 3 rear-right); each is a site actuator that
+pushes along body +z with a reaction yaw moment ``yaw_moment_coeff_m`` × thrust (N·m per N), the
+sign set by its spin direction, and an optional first-order motor lag. Terrain contact is an
+option: a collision sphere against the heightfield (MJX supports sphere–hfield; cheaper than a box).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+
+from rfodg_jax.core.errors import ConfigError
+
+# Rotor positions (unit X layout) and reaction-torque signs: props 0 and 1 spin CCW (seen from
+# above), which turns the body clockwise (−z); 2 and 3 spin CW (+z).
+ROTOR_DIRS = np.array([[1, -1], [-1, 1], [1, 1], [-1, -1]], np.float64) / math.sqrt(2.0)
+ROTOR_SPIN = np.array([-1.0, -1.0, 1.0, 1.0])
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadrotorParams:
+    mass_kg: float = 1.5
+    inertia_kgm2: tuple = (0.029, 0.029, 0.055)  # principal moments about body x, y, z
+    arm_length_m: float = 0.25  # CoM to rotor axis
+    max_thrust_per_rotor_n: float = 8.0  # thrust-to-weight ≈ 2.2
+    yaw_moment_coeff_m: float = 0.016
+    motor_time_constant_s: float = 0.02  # 0: thrust follows the command instantly
+    collision_radius_m: float = 0.3  # sphere enclosing the airframe and props
+    body_half_size_m: tuple = (0.12, 0.12, 0.04)  # visual box only
+
+    @classmethod
+    def from_cfg(cls, v) -> "QuadrotorParams":
+        p = cls(
+            mass_kg=float(v.mass_kg), inertia_kgm2=tuple(float(x) for x in v.inertia_kgm2),
+            arm_length_m=float(v.arm_length_m), max_thrust_per_rotor_n=float(v.max_thrust_per_rotor_n),
+            yaw_moment_coeff_m=float(v.yaw_moment_coeff_m), motor_time_constant_s=float(v.motor_time_constant_s),
+            collision_radius_m=float(v.collision_radius_m), body_half_size_m=tuple(float(x) for x in v.body_half_size_m),
+        )
+        for name in ("mass_kg", "arm_length_m", "max_thrust_per_rotor_n", "yaw_moment_coeff_m", "collision_radius_m"):
+            val = getattr(p, name)
+            if not (math.isfinite(val) and val > 0):
+                raise ConfigError(f"vehicle.{name} must be a positive number, got {val}")
+        if len(p.inertia_kgm2) != 3 or not all(math.isfinite(x) and x > 0 for x in p.inertia_kgm2):
+            raise ConfigError(f"vehicle.inertia_kgm2 must be three positive numbers, got {list(p.inertia_kgm2)}")
+        if not p.motor_time_constant_s >= 0:
+            raise ConfigError(f"vehicle.motor_time_constant_s must be ≥ 0, got {p.motor_time_constant_s}")
+        if 4 * p.max_thrust_per_rotor_n <= p.mass_kg * 9.81 * 1.2:
+            raise ConfigError(
+                f"vehicle: 4 × max_thrust_per_rotor_n = {4 * p.max_thrust_per_rotor_n:.1f} N cannot lift "
+                f"{p.mass_kg} kg with a 20% margin ({p.mass_kg * 9.81 * 1.2:.1f} N)"
+            )
+        return p
+
+    @property
+    def rotor_positions_m(self) -> np.ndarray:
+        """(4, 2) rotor (x, y) in base_link."""
+        return ROTOR_DIRS * self.arm_length_m
+
+    def allocation(self) -> np.ndarray:
+        """4×4 matrix A with [thrust_N, Mx, My, Mz]ᵀ = A @ rotor_thrusts_N (body frame)."""
+        xy = self.rotor_positions_m
+        return np.stack([np.ones(4), xy[:, 1], -xy[:, 0], ROTOR_SPIN * self.yaw_moment_coeff_m])
+
+
+@dataclasses.dataclass(frozen=True)
+class HfieldGeometry:
+    """MuJoCo hfield placement for a south-up grid (see NOTES-mjx.md)."""
+
+    nrow: int
+    ncol: int
+    size: tuple  # (radius_x, radius_y, elevation_z, base_z)
+    pos: tuple  # geom position: grid centre, z = lowest terrain
+    data: np.ndarray  # normalised [0, 1], row 0 = south
+
+    @classmethod
+    def from_grid(cls, z_south_up_m, x0_m, y0_m, dx_m, dy_m, base_m: float = 50.0):
+        z = np.asarray(z_south_up_m, np.float64)
+        nrow, ncol = z.shape
+        zmin, zmax = float(z.min()), float(z.max())
+        span = zmax - zmin
+        data = (z - zmin) / span if span > 0 else np.zeros_like(z)
+        rx, ry = (ncol - 1) * dx_m / 2, (nrow - 1) * dy_m / 2
+        return cls(nrow, ncol, (rx, ry, span if span > 0 else 1.0, base_m), (x0_m + rx, y0_m + ry, zmin),
+                   data.astype(np.float32))
+
+
+def mjcf(params: QuadrotorParams, hfield: HfieldGeometry, timestep_s: float, terrain_contact: bool) -> str:
+    m, (ixx, iyy, izz) = params.mass_kg, params.inertia_kgm2
+    con = 'contype="1" conaffinity="1"' if terrain_contact else 'contype="0" conaffinity="0"'
+    bx, by, bz = params.body_half_size_m
+    rotors, actuators = [], []
+    for i, ((x, y), s) in enumerate(zip(params.rotor_positions_m, ROTOR_SPIN)):
+        rotors.append(f'<site name="rotor{i}" pos="{x:.6f} {y:.6f} 0.02" size="0.01"/>')
+        gear = f"0 0 1 0 0 {s * params.yaw_moment_coeff_m:.6f}"
+        rng = f'ctrllimited="true" ctrlrange="0 {params.max_thrust_per_rotor_n}"'
+        if params.motor_time_constant_s > 0:
+            actuators.append(f'<general name="motor{i}" site="rotor{i}" gear="{gear}" {rng} dyntype="filterexact" '
+                             f'dynprm="{params.motor_time_constant_s}" gaintype="fixed" gainprm="1" biastype="none"/>')
+        else:
+            actuators.append(f'<motor name="motor{i}" site="rotor{i}" gear="{gear}" {rng}/>')
+    hs = " ".join(f"{v:.6f}" for v in hfield.size)
+    hp = " ".join(f"{v:.6f}" for v in hfield.pos)
+    return f"""<mujoco model="rfodg_quadrotor">
+  <option timestep="{timestep_s}" integrator="Euler" gravity="0 0 -9.81"/>
+  <asset>
+    <hfield name="terrain" nrow="{hfield.nrow}" ncol="{hfield.ncol}" size="{hs}"/>
+    <material name="default"/>
+  </asset>
+  <worldbody>
+    <geom name="terrain" type="hfield" hfield="terrain" pos="{hp}" {con} material="default"/>
+    <body name="base_link" pos="0 0 {hfield.pos[2] + hfield.size[2] + 100}">
+      <freejoint name="root"/>
+      <inertial pos="0 0 0" mass="{m}" diaginertia="{ixx} {iyy} {izz}"/>
+      <geom name="collision" type="sphere" size="{params.collision_radius_m}" {con} mass="0"/>
+      <geom name="frame" type="box" size="{bx} {by} {bz}" contype="0" conaffinity="0" mass="0"/>
+      {"".join(rotors)}
+    </body>
+  </worldbody>
+  <actuator>
+    {"".join(actuators)}
+  </actuator>
+</mujoco>
+"""
+
+
+def build_model(params: QuadrotorParams, hfield: HfieldGeometry, timestep_s: float, terrain_contact: bool):
+    """(mujoco.MjModel, mjx.Model) for the vehicle over the terrain."""
+    from rfodg_jax.physics._mjx import mjx
+
+    mj = mujoco.MjModel.from_xml_string(mjcf(params, hfield, timestep_s, terrain_contact))
+    mj.hfield_data[:] = hfield.data.ravel()
+    return mj, mjx.put_model(mj)
