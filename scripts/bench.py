@@ -39,14 +39,14 @@ from rfodg_jax.physics import controller
 from rfodg_jax.terrain import default_region
 from rfodg_jax.flights import placement
 from rfodg_jax.physics import vehicle as quadrotor
-from rfodg_jax.physics.engines import rigid_body
+from rfodg_jax.physics import engines
 from rfodg_jax.physics import rollout
 from rfodg_jax.terrain import region as terrain
 from rfodg_jax.core.config import CONF_PATH
 from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.render import appearance, frames, raymarch, texture
 from rfodg_jax.sensors import suite
-from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
+from rfodg_jax.core.math3d import rpy_to_quat_wxyz
 from rfodg_jax.flights.parametric import reference
 
 CONF = CONF_PATH
@@ -60,10 +60,7 @@ def device_name() -> str:
 def _vehicle(region, engine: str, contact: bool):
     hf = region.heightfield()
     vp = quadrotor.QuadrotorParams()
-    if engine == "rigid_body":
-        return hf, vp, rigid_body.build_model(vp, 0.005)
-    geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m), float(hf.dy_m))
-    return hf, vp, quadrotor.build_model(vp, geo, 0.005, contact)[1]
+    return hf, vp, engines.get(engine).build(vp, hf, 0.005, contact)
 
 
 def _flights(hf, batch: int):
@@ -82,11 +79,12 @@ def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: fl
     trajs, keys = _flights(hf, batch)
     n_rows = int(round(chunk_s * 200))
     sensors = _sensors()
-    kw = dict(n_rows=n_rows, substeps=1, terrain_contact=contact, sensors_cfg=sensors,
-              collision_radius_m=vp.collision_radius_m, touch_tolerance_m=0.0)
-    states = rollout.init_flights(model, cp, sensors, trajs, keys)
+    sc = rollout.StepConfig(sensors=sensors, collision_radius_m=vp.collision_radius_m, engine=engine,
+                            terrain_contact=contact)
+    kw = dict(n_rows=n_rows)
+    states = rollout.init_flights(model, cp, sc, trajs, keys)
     t0 = time.perf_counter()
-    states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(0), **kw)
+    states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(0), sc, **kw)
     jax.block_until_ready(rows)
     compile_s = time.perf_counter() - t0
     n_chunks = max(1, int(round(seconds / chunk_s)))
@@ -95,14 +93,14 @@ def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: fl
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(n_chunks):
-            states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(r0), **kw)
+            states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(r0), sc, **kw)
             host = jax.tree_util.tree_map(np.asarray, rows)  # include the device→host copy
             r0 += n_rows
         times.append(time.perf_counter() - t0)
     for _ in range(repeats):  # the device alone: rows stay on it
         t0 = time.perf_counter()
         for _ in range(n_chunks):
-            states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(r0), **kw)
+            states, rows = rollout.simulate_chunk(model, hf, cp, trajs, states, jnp.int32(r0), sc, **kw)
             r0 += n_rows
         jax.block_until_ready(rows)
         dev_times.append(time.perf_counter() - t0)
@@ -130,8 +128,9 @@ def bench_breakdown(region, batch: int, steps: int, repeats: int, engine: str) -
     cp = controller.make_params(vp, controller.ControllerConfig())
     trajs, keys = _flights(hf, batch)
     sensors = _sensors()
-    states = rollout.init_flights(model, cp, sensors, trajs, keys)
-    step = rollout._engine_step  # noqa: SLF001  (MJX or the rigid body, as the rollout picks)
+    sc = rollout.StepConfig(sensors=sensors, collision_radius_m=vp.collision_radius_m, engine=engine)
+    states = rollout.init_flights(model, cp, sc, trajs, keys)
+    step = engines.get(engine).step
     dt = 0.005
 
     def physics(c, i):
@@ -153,8 +152,7 @@ def bench_breakdown(region, batch: int, steps: int, repeats: int, engine: str) -
         return jax.vmap(one)(trajs, *c)
 
     def flight_step(c, i):  # + crash check and the row's height queries (the row itself is dropped)
-        fs = functools.partial(rollout.flight_step, model, hf, cp, sensors, terrain_contact=False,
-                               collision_radius_m=vp.collision_radius_m, touch_tolerance_m=0.0)
+        fs = functools.partial(rollout.flight_step, model, hf, cp, sc)
         return jax.vmap(lambda tr, st: fs(tr, st, i)[0])(trajs, c)
 
     parts = [("physics", physics, states.data), ("+controller", with_controller, states.data),
@@ -351,8 +349,8 @@ def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[d
 
 
 def bench_evaluate(dataset: Path, sift_frames: int) -> dict:
-    from rfodg_jax.evaluate.config import EvalConfig
-    from rfodg_jax.evaluate.run import evaluate
+    from rfodg_jax.evaluation.config import EvalConfig
+    from rfodg_jax.evaluation.run import evaluate
 
     with tempfile.TemporaryDirectory() as d:
         cfg = EvalConfig.from_cfg(OmegaConf.create({"out": d, "progress": False,

@@ -3,7 +3,7 @@
 
 import sys
 
-from rfodg_jax.evaluate.cli import main
+from rfodg_jax.evaluation.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -139,30 +139,27 @@ def rendered(tmp_path_factory, default_region):
     return out
 
 
-def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None, sensors=None, seed=0, wind_cfg=None):
+def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None, sensors=None, seed=0, wind_cfg=None,
+                engine="mjx"):
     """Fly a batch of BATCH trajectories for ``seconds`` at 200 Hz; returns rows as NumPy (T, B, ...)."""
     import jax
     import jax.numpy as jnp
 
-    from rfodg_jax.physics import rollout
-
     from rfodg_jax.flights.placement import flight_keys
-
-    model = sim["model"] if model is None else model
-    sensors = sim["sensors"] if sensors is None else sensors
-    trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
+    from rfodg_jax.physics import rollout
     from rfodg_jax.physics.wind import WindConfig
 
-    wind_cfg = WindConfig() if wind_cfg is None else wind_cfg
-    states = rollout.init_flights(model, sim["cp"], sensors, trajs, flight_keys(seed, np.arange(BATCH)), wind_cfg=wind_cfg)
+    model = sim["model"] if model is None else model
+    sc = rollout.StepConfig(sensors=sim["sensors"] if sensors is None else sensors,
+                            collision_radius_m=sim["vehicle"].collision_radius_m,
+                            touch_tolerance_m=0.05 if terrain_contact else 0.0, engine=engine,
+                            terrain_contact=terrain_contact, wind=WindConfig() if wind_cfg is None else wind_cfg)
+    trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
+    states = rollout.init_flights(model, sim["cp"], sc, trajs, flight_keys(seed, np.arange(BATCH)))
     n = int(round(seconds * 200)) + 1
     out = []
     for r0 in range(0, n, CHUNK):
-        states, rows = rollout.simulate_chunk(
-            model, sim["hf"], sim["cp"], trajs, states, jnp.int32(r0), n_rows=CHUNK, substeps=1,
-            terrain_contact=terrain_contact, sensors_cfg=sensors, wind_cfg=wind_cfg,
-            collision_radius_m=sim["vehicle"].collision_radius_m,
-            touch_tolerance_m=0.05 if terrain_contact else 0.0)
+        states, rows = rollout.simulate_chunk(model, sim["hf"], sim["cp"], trajs, states, jnp.int32(r0), sc, n_rows=CHUNK)
         out.append(jax.tree_util.tree_map(np.asarray, rows))
     rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *out)
     return rows, jax.tree_util.tree_map(np.asarray, states)

@@ -14,11 +14,11 @@ import rasterio
 from conftest import TINY, cfg
 
 from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
-from rfodg_jax.evaluate import image_to_map, reference
-from rfodg_jax.evaluate.cli import main as evaluate_main
-from rfodg_jax.evaluate.config import EvalConfig
-from rfodg_jax.evaluate.geometry import world_heightfield
-from rfodg_jax.evaluate.run import evaluate
+from rfodg_jax.evaluation import image_to_map, reference
+from rfodg_jax.evaluation.cli import main as evaluate_main
+from rfodg_jax.evaluation.config import EvalConfig
+from rfodg_jax.evaluation.geometry import world_heightfield
+from rfodg_jax.evaluation.run import evaluate
 from rfodg_jax.export.kml import KML_NS
 from rfodg_jax.dataset.poses import mount, rotations
 from rfodg_jax.core.errors import ConfigError

@@ -274,10 +274,10 @@ def test_sensor_columns_are_consistent_with_truth(dataset):
 
 
 def test_interrupted_run_looks_incomplete_and_resumes(dataset, tmp_path, monkeypatch):
-    import rfodg_jax.job.generate as pl
+    from rfodg_jax.job import assemble
 
     out = tmp_path / "killed"
-    real = pl._write_shard
+    real = assemble.write_flights_shard
     calls = []
 
     def dies_on_second(*a, **k):
@@ -286,14 +286,14 @@ def test_interrupted_run_looks_incomplete_and_resumes(dataset, tmp_path, monkeyp
             raise KeyboardInterrupt  # as if the user pressed Ctrl-C while the second batch was written
         return real(*a, **k)
 
-    monkeypatch.setattr(pl, "_write_shard", dies_on_second)
+    monkeypatch.setattr(assemble, "write_flights_shard", dies_on_second)
     with pytest.raises(KeyboardInterrupt):
         generate(cfg(*TINY, f"output.dir={out}"))
     m = json.loads((out / "manifest.json").read_text())
     assert m["complete"] is False and [s["path"] for s in m["shards"]] == ["shards/part-00000.parquet"]
     assert sorted(p.name for p in (out / "shards").iterdir()) == ["part-00000.parquet"]  # no half-written shard
     assert not list(out.glob(".tmp-*")) and not list(out.rglob("*.tmp"))
-    monkeypatch.setattr(pl, "_write_shard", real)
+    monkeypatch.setattr(assemble, "write_flights_shard", real)
     generate(cfg(*TINY, f"output.dir={out}"))
     assert json.loads((out / "manifest.json").read_text())["complete"] is True
     assert shard_hashes(out) == shard_hashes(dataset)

@@ -163,7 +163,7 @@ def test_a_csv_mission_flies_through_the_job(tmp_path, region):
     # The evaluation rebuilds the mission's reference from the manifest record alone: its tracking
     # error is the job's own, which used the reference inside the rollout.
     from rfodg_jax.dataset.reader import Dataset
-    from rfodg_jax.evaluate.reference import alignment
+    from rfodg_jax.evaluation.reference import alignment
 
     ds = Dataset(out)
     for f in m["flights"]:

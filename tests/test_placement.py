@@ -91,7 +91,8 @@ def test_distance_sets_each_flights_duration_to_cover_it():
     (arc length integrated densely), for circles and lemniscates alike."""
     from conftest import cfg
 
-    from rfodg_jax.job.generate import Settings, flight_distances_m, flight_durations
+    from rfodg_jax.job.plan import flight_distances_m, flight_durations
+    from rfodg_jax.job.settings import Settings
     from rfodg_jax.flights.parametric import Parametric, basis_from_normal
 
     s = Settings.from_cfg(cfg("trajectory.duration_s=null", "trajectory.distance_m=[3000,15000]"))

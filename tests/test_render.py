@@ -17,7 +17,7 @@ from rfodg_jax.job.generate import generate
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render import raymarch as rm
 from rfodg_jax.render.texture import make_texture
-from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
+from rfodg_jax.core.math3d import rpy_to_quat_wxyz
 
 CFG = rm.RenderConfig()
 
@@ -47,7 +47,7 @@ def render(cfg, scene, cam, p, q, looks=None, keys=None):
 
 def world_from_pose(p, q, cam_cfg):
     """4×4 T_world_optical from the recorded pose and the manifest's T_base_sensor."""
-    from rfodg_jax.physics.controller import quat_to_rot
+    from rfodg_jax.core.math3d import quat_to_rot
 
     T_wb = np.eye(4)
     T_wb[:3, :3] = np.asarray(quat_to_rot(jnp.asarray(q, jnp.float32)), np.float64)

@@ -63,7 +63,7 @@ def test_rigid_body_flies_the_same_flights(sim):
     cfg = PlacementConfig(radius_m=(40.0, 120.0), clearance_m=(30.0, 50.0), margin_m=60.0)
     trajs, _ = place_flights(11, np.arange(BATCH), sim["hf"], cfg)
     rows_mjx, _ = run_flights(sim, trajs, 6.0)
-    rows_rb, _ = run_flights(sim, trajs, 6.0, model=rigid_body.build_model(sim["vehicle"], 0.005))
+    rows_rb, _ = run_flights(sim, trajs, 6.0, model=rigid_body.build_model(sim["vehicle"], 0.005), engine="rigid_body")
     dpos = np.abs(rows_rb["pos_m"] - rows_mjx["pos_m"]).max()
     assert dpos < 5e-3, dpos
     np.testing.assert_allclose(rows_rb["imu_meas"], rows_mjx["imu_meas"], atol=0.05)
@@ -78,7 +78,7 @@ def test_rigid_body_refuses_terrain_contact():
     from conftest import cfg as compose
 
     from rfodg_jax.core.errors import ConfigError
-    from rfodg_jax.job.generate import Settings
+    from rfodg_jax.job.settings import Settings
 
     with pytest.raises(ConfigError, match="rigid_body has no terrain contact"):
         Settings.from_cfg(compose("physics.engine=rigid_body", "physics.terrain_contact=true"))

@@ -43,7 +43,7 @@ def test_noise_free_imu_is_the_physics_truth(clean):
     np.testing.assert_allclose(w, rows["omega_radps"], atol=1e-6)
     # The physics' own acceleration: semi-implicit Euler's velocity update is exactly v' = v + dt·a.
     q = rows["quat_wxyz"][:-1]
-    from rfodg_jax.physics.controller import quat_to_rot
+    from rfodg_jax.core.math3d import quat_to_rot
 
     R = jax.vmap(jax.vmap(quat_to_rot))(jnp.asarray(q))
     a_fd = (rows["vel_mps"][1:] - rows["vel_mps"][:-1]) * 200.0

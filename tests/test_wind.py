@@ -27,12 +27,11 @@ def test_free_body_in_steady_wind_reaches_wind_speed_with_the_drag_time_constant
     cfg_ = PlacementConfig(radius_m=(60.0, 60.0), clearance_m=(80.0, 80.0), margin_m=300.0)
     trajs, _ = place_flights(3, np.arange(1), sim["hf"], cfg_)
     trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
-    st = rollout.init_flights(model, sim["cp"], sim["sensors"], trajs, flight_keys(0, [0]), wind_cfg=STEADY)
+    sc = rollout.StepConfig(sensors=sim["sensors"], collision_radius_m=sim["vehicle"].collision_radius_m, wind=STEADY)
+    st = rollout.init_flights(model, sim["cp"], sc, trajs, flight_keys(0, [0]))
     d = st.data
     st = dataclasses.replace(st, data=d.replace(qvel=jnp.zeros_like(d.qvel)))
-    step = jax.vmap(lambda tr, s, i: rollout.flight_step(model, sim["hf"], sim["cp"], sim["sensors"], tr, s, i, False,
-                                                         sim["vehicle"].collision_radius_m, 0.0, STEADY)[0],
-                    in_axes=(0, 0, None))
+    step = jax.vmap(lambda tr, s, i: rollout.flight_step(model, sim["hf"], sim["cp"], sc, tr, s, i)[0], in_axes=(0, 0, None))
 
     @jax.jit
     def fly(st):

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rfodg_jax.physics.controller import quat_to_rot
+from rfodg_jax.core.math3d import quat_to_rot
 
 
 def rotations(a: dict, rows=None) -> np.ndarray:

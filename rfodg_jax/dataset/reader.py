@@ -12,13 +12,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from rfodg_jax.dataset.columns import PAPER_COLUMNS
+from rfodg_jax.dataset.columns import PAPER_COLUMNS, REQUIRED_EXTRA
 from rfodg_jax.core.errors import RfodgError
-
-# Columns beyond the paper's that readers of a dataset rely on (DESIGN.md's "then at least").
-REQUIRED_EXTRA = ["flight_id", "qw", "qx", "qy", "qz", "gt_latitude", "gt_longitude", "gt_amsl", "terrain_elevation",
-                  "gps_altitude", "baro_pressure", "gps_stamp", "baro_stamp", "lidar_stamp"]
-
 
 def sample_rows(stamp: np.ndarray) -> np.ndarray:
     """Rows that hold a sensor sample their predecessor did not: the zero-order hold of a

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pyarrow.csv as pacsv
 
+from rfodg_jax.dataset.atomic import atomic_path
 from rfodg_jax.dataset.columns import PAPER_COLUMNS
 from rfodg_jax.dataset.reader import Dataset
 
@@ -19,8 +19,7 @@ def export_csv(ds: Dataset, out_dir, flight_ids=None) -> list[Path]:
     for fid in flight_ids if flight_ids is not None else ds.flight_ids:
         table = ds.flight(fid, PAPER_COLUMNS).select(PAPER_COLUMNS)
         path = out_dir / f"flight_{fid:06d}.csv"
-        tmp = path.with_name(path.name + ".tmp")
-        pacsv.write_csv(table, tmp, pacsv.WriteOptions(quoting_style="needed"))
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            pacsv.write_csv(table, tmp, pacsv.WriteOptions(quoting_style="needed"))
         written.append(path)
     return written

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
+from rfodg_jax.dataset.atomic import atomic_path
 from rfodg_jax.dataset.reader import Dataset, sample_rows
 
 KML_NS = "http://www.opengis.net/kml/2.2"
@@ -58,9 +58,8 @@ def track_kml(name: str, a: dict, row_rate_hz: float, every_s: float = 1.0) -> E
 def write_kml(tree: ET.ElementTree, path) -> Path:
     """Write atomically (a temporary name, then renamed)."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tree.write(tmp, encoding="UTF-8", xml_declaration=True)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        tree.write(tmp, encoding="UTF-8", xml_declaration=True)
     return path
 
 

@@ -29,7 +29,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from rfodg_jax.dataset.reader import Dataset, DatasetError, sample_rows
 from rfodg_jax.dataset.poses import rotations
-from rfodg_jax.sensors.mount import rpy_to_quat_wxyz
+from rfodg_jax.core.constants import ISA_G0_MPS2, ISA_LAPSE_K_PER_M, ISA_R_AIR_J_PER_KG_K, ISA_T0_K
+from rfodg_jax.core.math3d import rpy_to_quat_wxyz
 
 TYPESTORE = Stores.ROS2_HUMBLE
 WORLD = "world"
@@ -124,8 +125,8 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         Pressure = T["sensor_msgs/msg/FluidPressure"]
         for i in sample_rows(a["baro_stamp"]):
             p = float(a["baro_pressure"][i])
-            temp = 288.15 - 0.0065 * float(a["gt_amsl"][i])  # ISA: dp/dh = −ρ g, for the variance only
-            sigma_pa = p / (287.053 * temp) * 9.80665 * baro["altitude_noise_sigma_m"]
+            temp = ISA_T0_K - ISA_LAPSE_K_PER_M * float(a["gt_amsl"][i])  # ISA: dp/dh = −ρ g, for the variance only
+            sigma_pa = p / (ISA_R_AIR_J_PER_KG_K * temp) * ISA_G0_MPS2 * baro["altitude_noise_sigma_m"]
             bag.write("/baro/pressure", "sensor_msgs/msg/FluidPressure", Pressure(
                 header=bag.header(a["baro_stamp"][i], "base_link"), fluid_pressure=p, variance=sigma_pa ** 2),
                 a["baro_stamp"][i])

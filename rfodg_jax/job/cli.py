@@ -41,8 +41,8 @@ def main(cfg: DictConfig) -> None:
             sweep_mod.write_index(sweep["sweep_dir"])
         ev = cfg.get("evaluate")
         if ev is not None and ev.get("after_generate"):
-            from rfodg_jax.evaluate.cli import run_and_report
-            from rfodg_jax.evaluate.config import EvalConfig
+            from rfodg_jax.evaluation.cli import run_and_report
+            from rfodg_jax.evaluation.config import EvalConfig
 
             status = run_and_report(out, EvalConfig.from_cfg(ev))
             if status:

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import cv2
 import numpy as np
 
+from rfodg_jax.dataset.atomic import atomic_path
 from rfodg_jax.terrain.region import WorldGrid
 
 _COLOURS = {"circle": (255, 170, 0), "lemniscate": (0, 200, 255), "mission": (255, 80, 200)}  # RGB
@@ -33,8 +32,6 @@ def draw_overview(path, ortho_rgb: np.ndarray, ortho_grid: WorldGrid, paths_xy: 
         cv2.circle(img, tuple(int(c) for c in pts[0]), 3 * 16, (255, 255, 255), 1, cv2.LINE_AA, shift=4)
         if bad:
             cv2.drawMarker(img, (int(u[-1]), int(v[-1])), (30, 30, 230), cv2.MARKER_TILTED_CROSS, 10, 2)
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"could not write {tmp}")
-    os.replace(tmp, path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise OSError(f"could not write {tmp}")

@@ -25,7 +25,11 @@ import numpy as np
 
 from rfodg_jax.flights import placement
 from rfodg_jax.core import sharding
-from rfodg_jax.job.generate import Settings, batch_chunks, batch_slice, physics_of, plan_job, rows_to_columns
+from rfodg_jax.dataset.columns import rows_to_columns
+from rfodg_jax.job.batches import batch_chunks, batch_slice, batches, physics_of
+from rfodg_jax.job.plan import plan_job
+from rfodg_jax.job.settings import Settings
+from rfodg_jax.sensors.camera import frame_rows
 from rfodg_jax.render import raymarch, stage, texture
 
 
@@ -56,16 +60,15 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
                                          raymarch.camera_for(s.sensors.camera)), mesh)
         _, looks_all = stage.draw_appearances(s.render.appearance, keys_all)
     every = s.sensors.camera.every_n_rows
-    B = min(s.batch_size, s.num_flights)
-    B_dev = sharding.round_batch(B, mesh)
-    for b0 in range(0, s.num_flights, B):
-        b1 = min(b0 + B, s.num_flights)
+    job_batches = batches(s)
+    B_dev = sharding.round_batch(job_batches[0][1] - job_batches[0][0], mesh)
+    for b0, b1 in job_batches:
         sl = batch_slice(b0, b1, B_dev)
         keys = sharding.shard_flights(jnp.asarray(keys_all)[sl], mesh)
         T = int(job.n_rows[b0:b1].max())
         for r0, n, rows, _ in batch_chunks(s, model, hf, cp, job.trajs, keys_all, b0, b1, B_dev, T, mesh):
             cols = {c: v[:n] for c, v in rows_to_columns(rows, to_host=False).items()}
-            f_rows = np.arange(-(-r0 // every) * every, r0 + n, every) if render and every else np.zeros(0, np.int64)
+            f_rows = frame_rows(s.sensors.camera, r0 + n, row0=r0) if render else np.zeros(0, np.int64)
             rgb = depth = None
             if len(f_rows):
                 loc = jnp.asarray(f_rows - r0)
@@ -74,7 +77,7 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
                 fk = stage.frame_keys(jnp.tile(keys, (len(f_rows), 1)), jnp.repeat(jnp.asarray(f_rows // every, jnp.int32), B_dev))
                 lk = jax.tree_util.tree_map(lambda v: jnp.tile(v[jnp.asarray(sl)], len(f_rows)), looks_all)
                 out = raymarch.render_frames(s.render, scene, cam, p, q, lk, fk,
-                                             vmap_frames=1 if jax.default_backend() == "cpu" else p.shape[0])
+                                             vmap_frames=stage.default_vmap_frames(s.vmap_frames, p.shape[0]))
                 rgb = out["rgb"].reshape(len(f_rows), B_dev, *out["rgb"].shape[1:])
                 if s.render.depth:
                     depth = out["depth"].reshape(len(f_rows), B_dev, *rgb.shape[2:4])

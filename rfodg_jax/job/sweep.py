@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from rfodg_jax.dataset.atomic import atomic_path, write_json_atomic
 from rfodg_jax.core.errors import ConfigError
 
 log = logging.getLogger("rfodg_jax")
@@ -87,15 +88,12 @@ def write_index(sweep_dir) -> Path:
         ids = [r["flight_id"] for r in rows]
         index = {"sweep_dir": str(sweep_dir), "jobs": jobs, "datasets_complete": sum(j["complete"] for j in jobs),
                  "flights": len(rows), "flight_ids_unique": len(ids) == len(set(ids))}
-        tmp = sweep_dir / (INDEX_JSON + ".tmp")
-        tmp.write_text(json.dumps(index, indent=1))
-        os.replace(tmp, sweep_dir / INDEX_JSON)
+        write_json_atomic(sweep_dir / INDEX_JSON, index)
         schema = pa.schema([("job_num", pa.int64()), ("dataset", pa.string()), ("flight_id", pa.int64()),
                             ("type", pa.string()), ("shard", pa.string()), ("rows", pa.int64()), ("frames", pa.int64()),
                             ("crashed", pa.bool_()), ("complete", pa.bool_())])
-        tmp = sweep_dir / (INDEX_PARQUET + ".tmp")
-        pq.write_table(pa.Table.from_pylist(rows, schema=schema), tmp)
-        os.replace(tmp, sweep_dir / INDEX_PARQUET)
+        with atomic_path(sweep_dir / INDEX_PARQUET) as tmp:
+            pq.write_table(pa.Table.from_pylist(rows, schema=schema), tmp)
     return sweep_dir / INDEX_JSON
 
 

@@ -14,12 +14,12 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from rfodg_jax.core.constants import GRAVITY_MPS2
 from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.math3d import quat_to_rot, vee
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.physics.vehicle import QuadrotorParams
 from rfodg_jax.flights.parametric import Reference
-
-GRAVITY_MPS2 = 9.81
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,35 +66,6 @@ def make_params(vehicle: QuadrotorParams, cfg: ControllerConfig) -> ControllerPa
     )
 
 
-def quat_to_rot(q_wxyz):
-    """Rotation matrix (body→world) of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = q_wxyz
-    return jnp.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def rot_to_quat(R):
-    """Unit quaternion (w, x, y, z) of a rotation matrix, with w ≥ 0 (Shepperd's method)."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    cands = jnp.array([
-        [1 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]],
-        [R[2, 1] - R[1, 2], 1 + R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]],
-        [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1 - R[0, 0] + R[1, 1] - R[2, 2], R[1, 2] + R[2, 1]],
-        [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1 - R[0, 0] - R[1, 1] + R[2, 2]],
-    ])
-    i = jnp.argmax(jnp.array([tr, R[0, 0], R[1, 1], R[2, 2]]))
-    q = cands[i]
-    q = q / jnp.linalg.norm(q)
-    return q * jnp.where(q[0] < 0, -1.0, 1.0)
-
-
-def _vee(S):
-    return jnp.array([S[2, 1], S[0, 2], S[1, 0]])
-
-
 def desired_attitude(cp: ControllerParams, ref: Reference, force_w):
     """Desired body→world rotation and body angular velocity for a desired force (world, N)."""
     fnorm = jnp.maximum(jnp.linalg.norm(force_w), 1e-6)
@@ -120,7 +91,7 @@ def control(cp: ControllerParams, ref: Reference, pos_w, quat_wxyz, vel_w, omega
     force = -cp.kx * (pos_w - ref.p_m) - cp.kv * (vel_w - ref.v_mps) + feedforward_force(cp, ref)
     Rd, Wd = desired_attitude(cp, ref, force)
     thrust = jnp.maximum(jnp.dot(force, R[:, 2]), 0.0)
-    eR = 0.5 * _vee(Rd.T @ R - R.T @ Rd)
+    eR = 0.5 * vee(Rd.T @ R - R.T @ Rd)
     eW = omega_b - R.T @ Rd @ Wd
     J = cp.inertia_kgm2
     moment = -cp.kR * eR - cp.kW * eW + jnp.cross(omega_b, J * omega_b)

@@ -13,58 +13,62 @@ check the body is frozen where it touched (nothing else would hold it up).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
-from rfodg_jax.physics._mjx import mjx
 
-from rfodg_jax.physics.controller import ControllerParams, control, desired_attitude, feedforward_force, quat_to_rot, rot_to_quat
-from rfodg_jax.physics.engines import rigid_body
 from rfodg_jax.core.heightfield import Heightfield, height_at
+from rfodg_jax.core.math3d import euler_zyx, quat_to_rot, rot_to_quat
 from rfodg_jax.core.pytree import pytree_dataclass
-from rfodg_jax.sensors import suite
-from rfodg_jax.physics import wind as wind_mod
 from rfodg_jax.flights.parametric import reference
+from rfodg_jax.physics import engines
+from rfodg_jax.physics import wind as wind_mod
+from rfodg_jax.physics.controller import ControllerParams, control, desired_attitude, feedforward_force
 from rfodg_jax.physics.wind import WindConfig
+from rfodg_jax.sensors import suite
+
+_STATIC = {"static": True}
 
 
-def _engine_timestep_s(model):
-    return model.timestep_s if isinstance(model, rigid_body.RigidBodyModel) else model.opt.timestep
+@pytree_dataclass
+class StepConfig:
+    """Everything a physics step needs besides the model, terrain, controller and flight: the
+    compile-time choices (static: a new value compiles a new program) and the two crash-check
+    distances (array leaves, m)."""
 
-
-def _engine_make_data(model):
-    return rigid_body.make_data(model) if isinstance(model, rigid_body.RigidBodyModel) else mjx.make_data(model)
-
-
-def _engine_step(model, d):
-    """One physics step: MJX, or the closed-form rigid body (physics.engine=rigid_body)."""
-    return rigid_body.step(model, d) if isinstance(model, rigid_body.RigidBodyModel) else mjx.step(model, d)
+    sensors: suite.SuiteConfig = dataclasses.field(metadata=_STATIC)
+    collision_radius_m: float  # the vehicle's collision sphere
+    touch_tolerance_m: float = 0.0  # slack of the height-query touch test
+    engine: str = dataclasses.field(default="mjx", metadata=_STATIC)  # a key of engines.ENGINES
+    substeps: int = dataclasses.field(default=1, metadata=_STATIC)  # physics steps per row
+    terrain_contact: bool = dataclasses.field(default=False, metadata=_STATIC)  # MJX contact is the crash check
+    wind: WindConfig = dataclasses.field(default=WindConfig(), metadata=_STATIC)
 
 
 @pytree_dataclass
 class FlightState:
-    data: mjx.Data | rigid_body.RigidBodyData
+    data: object  # the engine's data (mjx.Data or rigid_body.RigidBodyData)
     crashed: jnp.ndarray  # bool
     crash_time_s: jnp.ndarray  # float32, NaN until the first touch
     sensors: suite.SuiteState
     wind: wind_mod.WindState | None = None  # None: still air
 
 
-def init_flight(model: mjx.Model, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj, flight_key,
-                wind_cfg: WindConfig = WindConfig()) -> FlightState:
+def init_flight(model, cp: ControllerParams, sc: StepConfig, traj, flight_key) -> FlightState:
     """A flight on its reference at t = 0: position, velocity, attitude and body rates of the
     reference, motors already at their feed-forward thrusts (no start-up transient)."""
     ref = reference(traj, jnp.float32(0.0))
     Rd, Wd = desired_attitude(cp, ref, feedforward_force(cp, ref))
-    d = _engine_make_data(model)
+    d = engines.get(sc.engine).make_data(model)
     qpos = d.qpos.at[0:3].set(ref.p_m).at[3:7].set(rot_to_quat(Rd))
     qvel = d.qvel.at[0:3].set(ref.v_mps).at[3:6].set(Wd)
     u0 = control(cp, ref, ref.p_m, rot_to_quat(Rd), ref.v_mps, Wd)
     act = u0[: model.na] if model.na else d.act
     d = d.replace(qpos=qpos, qvel=qvel, ctrl=u0, act=act)
-    wind = wind_mod.draw(wind_cfg, jax.random.fold_in(flight_key, WIND_DOMAIN)) if wind_cfg.enabled else None
-    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32), suite.init(sensors_cfg, flight_key), wind)
+    wind = wind_mod.draw(sc.wind, jax.random.fold_in(flight_key, WIND_DOMAIN)) if sc.wind.enabled else None
+    return FlightState(d, jnp.array(False), jnp.array(jnp.nan, jnp.float32), suite.init(sc.sensors, flight_key), wind)
 
 
 WIND_DOMAIN = 0x57D
@@ -76,22 +80,14 @@ def draw_winds(wind_cfg: WindConfig, flight_keys) -> wind_mod.WindParams:
     return jax.vmap(lambda k: wind_mod.draw(wind_cfg, jax.random.fold_in(k, WIND_DOMAIN)).params)(flight_keys)
 
 
-def euler_zyx(R):
-    """(roll, pitch, yaw) in rad, Z-Y-X intrinsic, of a body→world rotation matrix."""
-    roll = jnp.arctan2(R[2, 1], R[2, 2])
-    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
-    yaw = jnp.arctan2(R[1, 0], R[0, 0])
-    return jnp.stack([roll, pitch, yaw])
-
-
-def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite.SuiteConfig, traj,
-                state: FlightState, step_index, terrain_contact: bool, collision_radius_m, touch_tolerance_m,
-                wind_cfg: WindConfig = WindConfig()):
+def flight_step(model, hf: Heightfield, cp: ControllerParams, sc: StepConfig, traj, state: FlightState, step_index):
     """Advance one flight by one physics step from t = step_index · dt.
 
     Returns (state at t + dt, the row of quantities at t: truth at t and every sensor's latest
     sample with a stamp ≤ t)."""
-    dt = _engine_timestep_s(model)
+    engine = engines.get(sc.engine)
+    wind_cfg, terrain_contact = sc.wind, sc.terrain_contact
+    dt = engine.timestep_s(model)
     t = step_index.astype(jnp.float32) * dt
     d = state.data
     ref = reference(traj, t)
@@ -103,19 +99,19 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite
                                            height_at(hf, d.qpos[0], d.qpos[1]))
         force = jnp.where(state.crashed, 0.0, wind_mod.drag_force_w(wind_cfg, d.qvel[0:3], wind_w))
         d = d.replace(xfrc_applied=d.xfrc_applied.at[1, 0:3].set(force))
-    new = _engine_step(model, d.replace(ctrl=u))
+    new = engine.step(model, d.replace(ctrl=u))
     qacc = new.qacc  # accelerations at t, from the forward dynamics the step integrated
     if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
         new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos),
                           qvel=jnp.where(state.crashed, 0.0, new.qvel))
         qacc = jnp.where(state.crashed, 0.0, qacc)
     ground = height_at(hf, new.qpos[0], new.qpos[1])
-    touch = new.qpos[2] - collision_radius_m <= ground + touch_tolerance_m
+    touch = new.qpos[2] - sc.collision_radius_m <= ground + sc.touch_tolerance_m
     newly = touch & ~state.crashed
     if not terrain_contact:
         new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
     crash_time = jnp.where(newly, t + dt, state.crash_time_s)
-    sensors = suite.step(sensors_cfg, hf, state.sensors, step_index, d.qpos, d.qvel, new.qpos, new.qvel, qacc,
+    sensors = suite.step(sc.sensors, hf, state.sensors, step_index, d.qpos, d.qvel, new.qpos, new.qvel, qacc,
                          wind_w if wind_cfg.enabled else None)
 
     R = quat_to_rot(d.qpos[3:7])
@@ -129,32 +125,27 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sensors_cfg: suite
         "crashed": state.crashed,
         "ref_pos_m": ref.p_m,
         "wind_mps": wind_w,
-        **suite.row(sensors_cfg, sensors, d.qpos, d.qvel, qacc),
+        **suite.row(sc.sensors, sensors, d.qpos, d.qvel, qacc),
     }
     return FlightState(new, state.crashed | touch, crash_time, sensors, wind_state), row
 
 
-@functools.partial(jax.jit, static_argnames=("n_rows", "substeps", "terrain_contact", "sensors_cfg", "wind_cfg"))
-def simulate_chunk(model, hf, cp, trajs, states, row0, *, n_rows: int, substeps: int, terrain_contact: bool,
-                   sensors_cfg: suite.SuiteConfig, collision_radius_m, touch_tolerance_m,
-                   wind_cfg: WindConfig = WindConfig()):
-    """Simulate ``n_rows`` rows of a batch from row ``row0``.
+@functools.partial(jax.jit, static_argnames=("n_rows",))
+def simulate_chunk(model, hf, cp, trajs, states, row0, sc: StepConfig, *, n_rows: int):
+    """Simulate ``n_rows`` rows of a batch from row ``row0`` (``sc.substeps`` physics steps a row).
 
     Returns (states, rows) with rows[name] shaped (n_rows, batch, ...)."""
-    step = functools.partial(flight_step, model, hf, cp, sensors_cfg, terrain_contact=terrain_contact,
-                             collision_radius_m=collision_radius_m, touch_tolerance_m=touch_tolerance_m,
-                             wind_cfg=wind_cfg)
-    vstep = jax.vmap(step, in_axes=(0, 0, None))
+    vstep = jax.vmap(functools.partial(flight_step, model, hf, cp, sc), in_axes=(0, 0, None))
 
     def one_row(states, r):
-        k0 = r * substeps
+        k0 = r * sc.substeps
         states, rows = vstep(trajs, states, k0)  # the row's own step records the row
-        states = jax.lax.fori_loop(1, substeps, lambda i, s: vstep(trajs, s, k0 + i)[0], states)
+        states = jax.lax.fori_loop(1, sc.substeps, lambda i, s: vstep(trajs, s, k0 + i)[0], states)
         return states, rows
 
     return jax.lax.scan(one_row, states, row0 + jnp.arange(n_rows, dtype=jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnames=("sensors_cfg", "wind_cfg"))
-def init_flights(model, cp, sensors_cfg, trajs, flight_keys, wind_cfg: WindConfig = WindConfig()):
-    return jax.vmap(lambda tr, k: init_flight(model, cp, sensors_cfg, tr, k, wind_cfg))(trajs, flight_keys)
+@jax.jit
+def init_flights(model, cp, sc: StepConfig, trajs, flight_keys):
+    return jax.vmap(lambda tr, k: init_flight(model, cp, sc, tr, k))(trajs, flight_keys)

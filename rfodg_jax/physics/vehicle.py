@@ -15,6 +15,7 @@ import math
 import mujoco
 import numpy as np
 
+from rfodg_jax.core.constants import GRAVITY_MPS2
 from rfodg_jax.core.errors import ConfigError
 
 # Rotor positions (unit X layout) and reaction-torque signs: props 0 and 1 spin CCW (seen from
@@ -50,10 +51,10 @@ class QuadrotorParams:
             raise ConfigError(f"vehicle.inertia_kgm2 must be three positive numbers, got {list(p.inertia_kgm2)}")
         if not p.motor_time_constant_s >= 0:
             raise ConfigError(f"vehicle.motor_time_constant_s must be ≥ 0, got {p.motor_time_constant_s}")
-        if 4 * p.max_thrust_per_rotor_n <= p.mass_kg * 9.81 * 1.2:
+        if 4 * p.max_thrust_per_rotor_n <= p.mass_kg * GRAVITY_MPS2 * 1.2:
             raise ConfigError(
                 f"vehicle: 4 × max_thrust_per_rotor_n = {4 * p.max_thrust_per_rotor_n:.1f} N cannot lift "
-                f"{p.mass_kg} kg with a 20% margin ({p.mass_kg * 9.81 * 1.2:.1f} N)"
+                f"{p.mass_kg} kg with a 20% margin ({p.mass_kg * GRAVITY_MPS2 * 1.2:.1f} N)"
             )
         return p
 
@@ -107,7 +108,7 @@ def mjcf(params: QuadrotorParams, hfield: HfieldGeometry, timestep_s: float, ter
     hs = " ".join(f"{v:.6f}" for v in hfield.size)
     hp = " ".join(f"{v:.6f}" for v in hfield.pos)
     return f"""<mujoco model="rfodg_quadrotor">
-  <option timestep="{timestep_s}" integrator="Euler" gravity="0 0 -9.81"/>
+  <option timestep="{timestep_s}" integrator="Euler" gravity="0 0 -{GRAVITY_MPS2}"/>
   <asset>
     <hfield name="terrain" nrow="{hfield.nrow}" ncol="{hfield.ncol}" size="{hs}"/>
     <material name="default"/>

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rfodg_jax.dataset.atomic import write_bytes_atomic
 from rfodg_jax.core.errors import OutputError
 
 
@@ -25,13 +26,9 @@ def write_png_atomic(path: Path, image: np.ndarray, compression: int = 1) -> Non
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
     if not ok:
         raise OutputError(f"OpenCV could not encode {path}")
-    tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
+        write_bytes_atomic(path, buf.tobytes())
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         raise OutputError(f"cannot write frame {path}: {e.strerror or e}") from None
 
 

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.physics.controller import quat_to_rot
+from rfodg_jax.core.math3d import quat_to_rot
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import Heightfield, height_at, ray_cast, slab_limits
 from rfodg_jax.core.pytree import pytree_dataclass

@@ -19,6 +19,20 @@ from rfodg_jax.render.raymarch import (Camera, RenderConfig, Scene, appearance_k
 from rfodg_jax.sensors.camera import CameraConfig, frame_rows, image_names
 
 
+def default_vmap_frames(configured: int | None, n_frames: int) -> int:
+    """Frames rendered side by side in one call (``render.vmap_frames``): by default one at a time
+    under ``lax.map`` on the CPU (vmapped frames are slower there), all of them on an accelerator."""
+    return configured or (1 if jax.default_backend() == "cpu" else n_frames)
+
+
+def chunk_frames(rcfg: RenderConfig, cam_cfg: CameraConfig, planned_frames: int) -> int:
+    """Frames per render call: ``render.batch_frames``, or 64 (CPU) / 1024 (GPU) frames of 320×240,
+    fewer for larger images (device memory goes with pixels: 1024 frames of 640×480 do not fit an
+    80 GB GPU); never more than the job plans, rounded up to a power of two (few compiled shapes)."""
+    px = cam_cfg.width * cam_cfg.height
+    cap = rcfg.batch_frames or max(1, (64 if jax.default_backend() == "cpu" else 1024) * 320 * 240 // px)
+    return max(1, min(cap, 1 << max(planned_frames - 1, 0).bit_length()))
+
 
 @jax.jit
 def frame_keys(flight_keys, k):

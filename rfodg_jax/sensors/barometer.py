@@ -18,18 +18,15 @@ import math
 import jax
 import jax.numpy as jnp
 
+from rfodg_jax.core.constants import (ISA_G0_MPS2, ISA_LAPSE_K_PER_M, ISA_M_AIR_KG_PER_MOL, ISA_P0_PA,
+                                      ISA_R_AIR_J_PER_KG_K, ISA_R_GAS_J_PER_MOL_K, ISA_T0_K)
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.truth import Truth
 
-P0_PA = 101325.0
-T0_K = 288.15
-LAPSE_K_PER_M = 0.0065
-G0 = 9.80665
-M_AIR = 0.0289644
-R_GAS = 8.3144598
-EXPONENT = G0 * M_AIR / (R_GAS * LAPSE_K_PER_M)  # ≈ 5.25588
+P0_PA, T0_K, LAPSE_K_PER_M = ISA_P0_PA, ISA_T0_K, ISA_LAPSE_K_PER_M
+EXPONENT = ISA_G0_MPS2 * ISA_M_AIR_KG_PER_MOL / (ISA_R_GAS_J_PER_MOL_K * ISA_LAPSE_K_PER_M)  # ≈ 5.25588
 
 
 def isa_pressure_pa(h_m, p_sea_pa=P0_PA, t_sea_k=T0_K):
@@ -97,7 +94,7 @@ def sample(cfg: BaroConfig, st: BaroState, key, truth: Truth):
     p = true_pressure_pa(cfg, h)
     if cfg.dynamic_pressure_coefficient != 0.0 and truth.air_w is not None:
         rel = truth.v_w - truth.air_w
-        rho = p / (287.053 * (T0_K + cfg.temperature_offset_k - LAPSE_K_PER_M * h))
+        rho = p / (ISA_R_AIR_J_PER_KG_K * (T0_K + cfg.temperature_offset_k - LAPSE_K_PER_M * h))
         p = p + cfg.dynamic_pressure_coefficient * 0.5 * rho * jnp.dot(rel, rel)
     if cfg.noise:
         k1, k2 = jax.random.split(key)

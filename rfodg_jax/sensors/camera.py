@@ -79,9 +79,12 @@ class CameraConfig:
                 "image_name": "data_recordings/flight_NNNNNN/frame_NNNNNN.png (frame number = row // every_n_rows)"}
 
 
-def frame_rows(cfg: CameraConfig, n_rows: int) -> np.ndarray:
-    """Row indices (of one flight with n_rows rows) that carry a frame."""
-    return np.arange(0, n_rows, cfg.every_n_rows) if cfg.enabled else np.zeros(0, np.int64)
+def frame_rows(cfg: CameraConfig, n_rows: int, row0: int = 0) -> np.ndarray:
+    """Row indices in [row0, n_rows) of a flight that carry a frame (every ``every_n_rows``-th row
+    from row 0)."""
+    if not cfg.enabled:
+        return np.zeros(0, np.int64)
+    return np.arange(-(-row0 // cfg.every_n_rows) * cfg.every_n_rows, n_rows, cfg.every_n_rows)
 
 
 def image_names(flight_id: int, frames: np.ndarray) -> list:

@@ -8,24 +8,7 @@ import math
 import numpy as np
 
 from rfodg_jax.core.errors import ConfigError
-
-
-def rpy_to_matrix(rpy) -> np.ndarray:
-    """Rotation matrix of fixed-axis roll-pitch-yaw (R = Rz(yaw) Ry(pitch) Rx(roll)), ROS convention."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def rpy_to_quat_wxyz(roll, pitch, yaw) -> np.ndarray:
-    """Quaternion (w, x, y, z) of the same fixed-axis roll-pitch-yaw; arrays broadcast, last axis 4."""
-    cr, sr, cp, sp, cy, sy = (np.cos(np.multiply(roll, 0.5)), np.sin(np.multiply(roll, 0.5)),
-                              np.cos(np.multiply(pitch, 0.5)), np.sin(np.multiply(pitch, 0.5)),
-                              np.cos(np.multiply(yaw, 0.5)), np.sin(np.multiply(yaw, 0.5)))
-    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy], -1)
+from rfodg_jax.core.math3d import rpy_to_matrix
 
 
 @dataclasses.dataclass(frozen=True)

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from rfodg_jax.physics.controller import quat_to_rot
+from rfodg_jax.core.constants import GRAVITY_W_MPS2
+from rfodg_jax.core.math3d import quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
-
-GRAVITY_W = (0.0, 0.0, -9.81)  # m/s², world frame (z up), as in the MJCF
 
 
 @pytree_dataclass
@@ -44,5 +43,5 @@ def specific_force_b(t: Truth, r_b=(0.0, 0.0, 0.0)):
     """What an ideal accelerometer at body point r_b reads, body frame: Rᵀ(a − g) plus the
     lever-arm terms α × r + ω × (ω × r). Hovering: (0, 0, +9.81)."""
     r = jnp.asarray(r_b, jnp.float32)
-    f = t.R_wb.T @ (t.acc_w - jnp.asarray(GRAVITY_W, jnp.float32))
+    f = t.R_wb.T @ (t.acc_w - jnp.asarray(GRAVITY_W_MPS2, jnp.float32))
     return f + jnp.cross(t.alpha_b, r) + jnp.cross(t.omega_b, jnp.cross(t.omega_b, r))

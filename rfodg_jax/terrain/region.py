@@ -26,6 +26,7 @@ from rasterio.fill import fillnodata
 from rasterio.transform import Affine
 from rasterio.warp import reproject
 
+from rfodg_jax.dataset.atomic import atomic_path
 from rfodg_jax.core.errors import TerrainError
 from rfodg_jax.terrain.world_frame import WorldFrame, world_frame_for
 from rfodg_jax.core.heightfield import Heightfield, make_heightfield
@@ -314,14 +315,8 @@ def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None):
                    blockysize=256, compress="deflate", predictor=2, num_threads="all_cpus", bigtiff="if_safer")
     if arr.shape[0] == 3:
         profile["photometric"] = "RGB"
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with rasterio.open(tmp, "w", **profile) as ds:
-            ds.write(arr)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as ds:
+        ds.write(arr)
 
 
 REGION_FILES = {"dem": "region/dem.tif", "ortho": "region/ortho.tif"}  # relative to the dataset
@@ -333,9 +328,8 @@ def write_region(region: Region, region_dir) -> dict:
     region_dir.mkdir(parents=True, exist_ok=True)
     write_geotiff(region_dir / "dem.tif", region.dem_m, region.grid)
     if region.ortho_file is not None:
-        tmp = region_dir / "ortho.tif.tmp"
-        shutil.copyfile(region.ortho_file, tmp)
-        os.replace(tmp, region_dir / "ortho.tif")
+        with atomic_path(region_dir / "ortho.tif") as tmp:
+            shutil.copyfile(region.ortho_file, tmp)
     else:
         write_geotiff(region_dir / "ortho.tif", region.ortho_rgb, region.ortho_grid)
     return dict(REGION_FILES)

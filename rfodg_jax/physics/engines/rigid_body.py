@@ -26,11 +26,14 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.physics.controller import quat_to_rot
+from rfodg_jax.core.constants import GRAVITY_W_MPS2
+from rfodg_jax.core.math3d import quat_integrate, quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.physics.vehicle import ROTOR_SPIN, QuadrotorParams
 
-GRAVITY_W_MPS2 = (0.0, 0.0, -9.81)
+NAME = "rigid_body"
+DESCRIPTION = "rigid_body (closed-form MuJoCo dynamics of the vehicle MJCF)"
+HAS_TERRAIN_CONTACT = False
 
 
 @pytree_dataclass
@@ -76,27 +79,22 @@ def build_model(params: QuadrotorParams, timestep_s: float) -> RigidBodyModel:
         ctrl_max_n=f32(params.max_thrust_per_rotor_n), na=4 if tau > 0 else 0)
 
 
+def build(params: QuadrotorParams, hf, timestep_s: float, terrain_contact: bool) -> RigidBodyModel:
+    """The engine interface's ``build``: the terrain plays no part (no contact; the rollout's
+    height query is the crash check)."""
+    if terrain_contact:
+        raise ValueError("the rigid_body engine has no terrain contact")
+    return build_model(params, timestep_s)
+
+
+def timestep_s(model: RigidBodyModel):
+    return model.timestep_s
+
+
 def make_data(model: RigidBodyModel) -> RigidBodyData:
     z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
     return RigidBodyData(qpos=jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32), qvel=z(6), act=z(model.na), ctrl=z(4),
                          qacc=z(6), xfrc_applied=z(2, 6), time=jnp.float32(0.0))
-
-
-def _quat_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
-
-
-def quat_integrate(q, omega_b_radps, dt_s):
-    """q ⊗ (rotation by |ω|·dt about ω), normalised: MuJoCo's free-joint quaternion update."""
-    norm = jnp.linalg.norm(omega_b_radps)
-    axis = omega_b_radps / (norm + 1e-15)  # MuJoCo's mjMINVAL guard
-    half = 0.5 * dt_s * norm
-    dq = jnp.concatenate([jnp.cos(half)[None], jnp.sin(half) * axis])
-    out = _quat_mul(q, dq)
-    return out / jnp.linalg.norm(out)
 
 
 def step(model: RigidBodyModel, d: RigidBodyData) -> RigidBodyData:

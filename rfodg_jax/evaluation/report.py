@@ -3,8 +3,8 @@ paper's numbers beside ours, the consistency checks, per-flight tables and the f
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
+from rfodg_jax.dataset.atomic import write_text_atomic
 
 MAX_ROWS = 100  # per-flight tables list this many flights; metrics.json has them all
 
@@ -109,9 +109,7 @@ def write_report(path, m: dict) -> Path:
         for p in figs.get("sift", []):
             L += [f"![SIFT]({p})", ""]
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(L) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(L) + "\n")
     return path
 
 

@@ -16,12 +16,13 @@ import math
 
 import numpy as np
 
+from rfodg_jax.dataset.columns import STAMPED_SENSORS
 from rfodg_jax.dataset.reader import named_rows, sample_rows
-from rfodg_jax.evaluate.geometry import cast
-from rfodg_jax.evaluate.elevation import lidar_rows
+from rfodg_jax.evaluation.geometry import cast
+from rfodg_jax.evaluation.elevation import lidar_rows
 from rfodg_jax.dataset.poses import mount, sensor_poses
 
-SENSOR_STAMPS = ("imu", "gps", "baro", "lidar")
+SENSOR_STAMPS = STAMPED_SENSORS  # the sensors whose rows carry a <sensor>_stamp column
 
 
 @dataclasses.dataclass

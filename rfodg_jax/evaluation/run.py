@@ -14,15 +14,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
-from rfodg_jax.evaluate import consistency, elevation, image_to_map, reference
-from rfodg_jax.evaluate.config import EvalConfig
-from rfodg_jax.evaluate.geometry import world_heightfield
-from rfodg_jax.evaluate.raster import RasterError
+from rfodg_jax.evaluation import consistency, elevation, image_to_map, reference
+from rfodg_jax.evaluation.config import EvalConfig
+from rfodg_jax.evaluation.geometry import world_heightfield
+from rfodg_jax.evaluation.raster import RasterError
 from rfodg_jax.export.kml import kml_name, track_kml, write_kml
 from rfodg_jax.terrain.world_frame import WorldFrame
 from rfodg_jax.dataset.poses import sensor_poses
 from rfodg_jax.dataset.manifest import engine_info
-from rfodg_jax.dataset.shards import write_json_atomic
+from rfodg_jax.dataset.atomic import write_json_atomic
 
 
 # The paper's reported ranges (OS-RFODG, Tables 5 and 6), for the side-by-side tables.
@@ -199,13 +199,13 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
     }
     figures = {}
     if cfg.plots:
-        from rfodg_jax.evaluate import plots
+        from rfodg_jax.evaluation import plots
 
         figures = plots.write_all(out, ds, metrics, overview, profiles, paths, draws)
     metrics["figures"] = figures
     metrics["wall_time_s"] = round(time.time() - t0, 2)
     write_json_atomic(out / "metrics.json", _finite(metrics))
-    from rfodg_jax.evaluate import report
+    from rfodg_jax.evaluation import report
 
     report.write_report(out / "report.md", metrics)
     return {"out": out, "metrics": metrics, "failed": failed}

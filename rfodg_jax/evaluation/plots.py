@@ -9,14 +9,14 @@ import rasterio
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from rfodg_jax.evaluate.image_to_map import match_figure_image
+from rfodg_jax.dataset.atomic import atomic_path
+from rfodg_jax.evaluation.image_to_map import match_figure_image
 
 
 def _save(fig: Figure, path: Path) -> str:
     FigureCanvasAgg(fig)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    tmp.replace(path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
     return path.name
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import rasterio
 from rasterio.windows import Window
 
-from rfodg_jax.evaluate.geometry import cast
+from rfodg_jax.evaluation.geometry import cast
 
 
 @dataclasses.dataclass(frozen=True)

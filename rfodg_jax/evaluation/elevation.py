@@ -17,7 +17,7 @@ import numpy as np
 
 from rfodg_jax.dataset.reader import sample_rows
 from rfodg_jax.dataset.poses import sensor_poses
-from rfodg_jax.evaluate.raster import sample_bilinear
+from rfodg_jax.evaluation.raster import sample_bilinear
 
 
 def error_stats(estimate_m: np.ndarray, dem_m: np.ndarray) -> dict:

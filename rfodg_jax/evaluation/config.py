@@ -9,7 +9,7 @@ from omegaconf import OmegaConf
 
 from rfodg_jax.core.config import CONF_PATH, read_number
 from rfodg_jax.core.errors import ConfigError
-from rfodg_jax.evaluate.image_to_map import SiftConfig
+from rfodg_jax.evaluation.image_to_map import SiftConfig
 
 DEFAULTS_YAML = CONF_PATH / "evaluate" / "default.yaml"
 

@@ -30,7 +30,7 @@ def parse(argv):
 
 
 def config_from_args(args):
-    from rfodg_jax.evaluate.config import EvalConfig
+    from rfodg_jax.evaluation.config import EvalConfig
 
     bad = [o for o in args.overrides if "=" not in o]
     if bad:
@@ -46,10 +46,10 @@ def config_from_args(args):
 
 def run_and_report(dataset, cfg) -> int:
     """Evaluate and print where the report went; the exit status for the command."""
-    from rfodg_jax.evaluate.run import evaluate
+    from rfodg_jax.evaluation.run import evaluate
 
     res = evaluate(dataset, cfg)
-    from rfodg_jax.evaluate.report import summary_table
+    from rfodg_jax.evaluation.report import summary_table
 
     agg = res["metrics"]["aggregate"]
     print("\n".join(summary_table(res["metrics"])))

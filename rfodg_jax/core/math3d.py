@@ -1,0 +1,91 @@
+"""Every rotation, quaternion and Euler-angle helper of the project, in one place.
+
+Conventions (REP 103): quaternions are (w, x, y, z) and rotate body → world; rotation matrices
+are body→world (a body vector v_b maps to R @ v_b in the world); roll-pitch-yaw are fixed-axis
+(R = Rz(yaw) Ry(pitch) Rx(roll)), the same as Z-Y-X intrinsic Euler angles, as ROS TF uses them.
+
+The JAX functions are written for one rotation (vmap for many); the NumPy ones (``rpy_*``)
+serve the host side (mounts, manifests, exports) and broadcast.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def quat_to_rot(q_wxyz):
+    """Rotation matrix (body→world) of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q_wxyz
+    return jnp.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def rot_to_quat(R):
+    """Unit quaternion (w, x, y, z) of a rotation matrix, with w ≥ 0 (Shepperd's method)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    cands = jnp.array([
+        [1 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]],
+        [R[2, 1] - R[1, 2], 1 + R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]],
+        [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1 - R[0, 0] + R[1, 1] - R[2, 2], R[1, 2] + R[2, 1]],
+        [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1 - R[0, 0] - R[1, 1] + R[2, 2]],
+    ])
+    i = jnp.argmax(jnp.array([tr, R[0, 0], R[1, 1], R[2, 2]]))
+    q = cands[i]
+    q = q / jnp.linalg.norm(q)
+    return q * jnp.where(q[0] < 0, -1.0, 1.0)
+
+
+def quat_mul(a, b):
+    """Hamilton product a ⊗ b of quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+def quat_integrate(q, omega_b_radps, dt_s):
+    """q ⊗ (rotation by |ω|·dt about ω), normalised: MuJoCo's free-joint quaternion update for a
+    body-frame angular velocity ω (rad/s) over dt (s)."""
+    norm = jnp.linalg.norm(omega_b_radps)
+    axis = omega_b_radps / (norm + 1e-15)  # MuJoCo's mjMINVAL guard
+    half = 0.5 * dt_s * norm
+    dq = jnp.concatenate([jnp.cos(half)[None], jnp.sin(half) * axis])
+    out = quat_mul(q, dq)
+    return out / jnp.linalg.norm(out)
+
+
+def euler_zyx(R):
+    """(roll, pitch, yaw) in rad, Z-Y-X intrinsic, of a body→world rotation matrix."""
+    roll = jnp.arctan2(R[2, 1], R[2, 2])
+    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(R[1, 0], R[0, 0])
+    return jnp.stack([roll, pitch, yaw])
+
+
+def vee(S):
+    """The vector ω of a skew-symmetric matrix S = [ω]×."""
+    return jnp.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def rpy_to_matrix(rpy) -> np.ndarray:
+    """Rotation matrix of fixed-axis roll-pitch-yaw (R = Rz(yaw) Ry(pitch) Rx(roll)), ROS convention."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def rpy_to_quat_wxyz(roll, pitch, yaw) -> np.ndarray:
+    """Quaternion (w, x, y, z) of the same fixed-axis roll-pitch-yaw; arrays broadcast, last axis 4."""
+    cr, sr, cp, sp, cy, sy = (np.cos(np.multiply(roll, 0.5)), np.sin(np.multiply(roll, 0.5)),
+                              np.cos(np.multiply(pitch, 0.5)), np.sin(np.multiply(pitch, 0.5)),
+                              np.cos(np.multiply(yaw, 0.5)), np.sin(np.multiply(yaw, 0.5)))
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy], -1)

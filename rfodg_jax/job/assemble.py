@@ -1,0 +1,82 @@
+"""Shard assembly: a group of flights' rows, read back from the batch's spool, become one Parquet
+shard — the host-made columns added (time, flight id, sensor stamps, WGS84 through pyproj, frame
+names) — and each flight's results (crash, tracking error, frames) are computed for the manifest.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rfodg_jax.dataset import columns as cols
+from rfodg_jax.dataset.shards import write_shard
+from rfodg_jax.dataset.spool import BatchSpool
+from rfodg_jax.render import stage
+from rfodg_jax.sensors import suite
+from rfodg_jax.sensors.camera import image_names
+
+# Spool columns a shard stores as they are (the rest are spool-only, see columns.SPOOL_ONLY).
+_STORED = [n for n in cols.SPOOL_DTYPES if n in cols.BY_NAME]
+
+
+def write_flights_shard(out, name: str, spool: BatchSpool, i0: int, i1: int, ids, n_rows, s, region, flight_recs,
+                        crash_t, frames: dict) -> dict:
+    """Write the shard ``name`` of spool flights [i0, i1); ``frames`` maps a flight's index in the
+    shard to its rows with a written frame. Updates ``flight_recs`` with each flight's results and
+    returns the shard's manifest record."""
+    parts: dict[str, list] = {}
+    results = []
+    for j, i in enumerate(range(i0, i1)):
+        flight_cols, res = _flight_rows(spool, i, int(n_rows[j]), int(ids[j]), s, frames.get(j, np.zeros(0, np.int64)),
+                                        crash_t[j], name)
+        for k, v in flight_cols.items():
+            parts.setdefault(k, []).append(v)
+        flight_recs[j].update({k: v for k, v in res.items() if k != "flight_id"})
+        results.append(res)
+    columns = _host_columns({k: np.concatenate(v) for k, v in parts.items()}, region)
+    rec = write_shard(out / name, columns, {"seed": s.seed, "flight_ids": [int(x) for x in ids]}, s.compression)
+    return {"path": name, "rows": rec["rows"], "sha256": rec["sha256"], "seed": s.seed,
+            "flight_ids": [int(x) for x in ids], "flight_results": results}
+
+
+def _flight_rows(spool: BatchSpool, i: int, n: int, flight_id: int, s, rows_with_frames, crash_t: float, shard: str):
+    """One flight's shard columns (world-frame GPS still in metres) and its result record."""
+    c = {k: spool.flight(k, i, n) for k in _STORED}
+    c["timestamp"] = np.arange(n, dtype=np.float64) / s.row_rate_hz
+    c["flight_id"] = np.full(n, flight_id, np.int64)
+    for sensor, clock in zip(suite.NAMES, s.sensors.clocks):  # stamps exactly on each sensor's own grid, float64
+        k = spool.flight(f"{sensor}_k", i, n).astype(np.float64)
+        c[f"{sensor}_stamp"] = np.where(k >= 0, k / clock.rate_hz, np.nan)
+    c["gps_x"], c["gps_y"] = spool.flight("gps_x", i, n), spool.flight("gps_y", i, n)
+    names = np.full(n, None, object)
+    names[rows_with_frames] = image_names(flight_id, rows_with_frames // s.sensors.camera.every_n_rows)
+    c["image_name"] = names
+    if s.rendering and s.render.depth:
+        depth = np.full(n, None, object)
+        depth[rows_with_frames] = stage.depth_names(list(names[rows_with_frames]))
+        c["depth_name"] = depth
+    crashed = c["crashed"]
+    ok = ~crashed
+    pos = [c[a] for a in ("tx", "ty", "tz")]
+    err = np.sqrt(sum((p - spool.flight(r, i, n)) ** 2 for p, r in zip(pos, ("ref_x", "ref_y", "ref_z"))))
+    res = {
+        "flight_id": flight_id, "rows": n, "crashed": bool(crashed.any()),
+        "crash_time_s": float(crash_t) if crashed.any() and np.isfinite(crash_t) else None,
+        "crash_position": [float(p[np.argmax(crashed)]) for p in pos] if crashed.any() else None,
+        "tracking_rms_m": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
+        "tracking_max_m": float(err[ok].max()) if ok.any() else None,
+        "frames": int(len(rows_with_frames)),
+        "shard": shard,
+    }
+    return c, res
+
+
+def _host_columns(columns: dict, region) -> dict:
+    """Add the WGS84 columns (pyproj, float64) and drop GPS in world metres."""
+    lon, lat = region.frame.to_wgs84(columns["tx"], columns["ty"])
+    columns["gt_latitude"], columns["gt_longitude"] = lat, lon
+    columns["gt_amsl"] = columns["tz"]
+    gx, gy = columns.pop("gps_x"), columns.pop("gps_y")
+    ok = np.isfinite(gx) & np.isfinite(gy)
+    glon, glat = region.frame.to_wgs84(np.where(ok, gx, 0.0), np.where(ok, gy, 0.0))
+    columns["longitude"], columns["latitude"] = np.where(ok, glon, np.nan), np.where(ok, glat, np.nan)
+    return columns

@@ -1,0 +1,54 @@
+"""The device side of a batch, shared by the disk job and the in-memory stream: the engine's model
+for the job's vehicle, and the time-chunked rollout of one padded, sharded batch of flights.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfodg_jax.core import sharding
+from rfodg_jax.job.settings import Settings
+from rfodg_jax.physics import controller as ctl
+from rfodg_jax.physics import engines, rollout
+
+
+def physics_of(s: Settings, hf):
+    """(physics model, controller parameters) for the job's vehicle: the engine ``physics.engine``
+    builds its model over the heightfield (:mod:`rfodg_jax.physics.engines`)."""
+    model = engines.get(s.engine).build(s.vehicle, hf, 1.0 / s.physics_rate_hz, s.terrain_contact)
+    return model, ctl.make_params(s.vehicle, s.controller)
+
+
+def batches(s: Settings) -> list[tuple[int, int]]:
+    """The job's batches [b0, b1) of flight indices; batch_size is whole shards, so no batch splits a shard."""
+    B = min(s.batch_size, s.num_flights)
+    return [(b0, min(b0 + B, s.num_flights)) for b0 in range(0, s.num_flights, B)]
+
+
+def batch_slice(b0: int, b1: int, B_dev: int) -> np.ndarray:
+    """Indices of batch [b0, b1) padded to the compiled batch size by repeating its last flight."""
+    return np.r_[b0:b1, np.full(B_dev - (b1 - b0), b1 - 1)]
+
+
+def batch_chunks(s: Settings, model, hf, cp, trajs, flight_keys, b0: int, b1: int, B_dev: int, T: int, mesh=None):
+    """Simulate flights [b0, b1) (padded to B_dev, split over the mesh) for T rows; yields
+    (row0, valid rows, rows {name: (chunk rows, B_dev, ...)} on the device, states after the chunk).
+    Chunk k+1 is dispatched before chunk k is yielded, so the device works while the caller copies."""
+    sl = batch_slice(b0, b1, B_dev)
+    batch_trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs), mesh)
+    batch_keys = sharding.shard_flights(jnp.asarray(flight_keys)[sl], mesh)
+    sc = s.step_config()
+    states = rollout.init_flights(model, cp, sc, batch_trajs, batch_keys)
+
+    def dispatch(states, r0):
+        return rollout.simulate_chunk(model, hf, cp, batch_trajs, states, jnp.int32(r0), sc, n_rows=s.chunk_rows)
+
+    starts = list(range(0, T, s.chunk_rows))
+    nxt = dispatch(states, starts[0])
+    for k, r0 in enumerate(starts):
+        states, rows = nxt
+        if k + 1 < len(starts):
+            nxt = dispatch(states, starts[k + 1])
+        yield r0, min(s.chunk_rows, T - r0), rows, states

@@ -1,0 +1,121 @@
+"""Stage 3 of the job: the plan — the terrain loaded and every flight's reference placed (parametric)
+or resolved (missions), with its duration and row count, before anything is simulated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import jax
+import numpy as np
+from omegaconf import DictConfig
+
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.dataset import manifest as mf
+from rfodg_jax.flights import placement
+from rfodg_jax.flights.missions.plan import plan_flights
+from rfodg_jax.flights.parametric import phase_for_length
+from rfodg_jax.job.settings import Settings
+from rfodg_jax.terrain import default_region
+from rfodg_jax.terrain import region as terrain
+
+log = logging.getLogger("rfodg_jax")
+
+
+def load_terrain(cfg: DictConfig) -> terrain.Region:
+    tc = cfg.terrain
+    dem, ortho = tc.get("dem"), tc.get("ortho")
+    if dem is None:
+        if ortho is not None:
+            raise ConfigError("terrain.ortho is set but terrain.dem is not; give the DEM the orthophoto belongs to")
+        dem, ortho = default_region.ensure_default_region(tc.get("cache_dir"))
+    return terrain.load_region(dem, ortho, resolution_m=tc.get("resolution_m"),
+                               ortho_resolution_m=float(tc.get("ortho_resolution_m", 1.0)),
+                               relief_resolution_m=tc.get("relief_resolution_m"))
+
+
+def flight_distances_m(s: Settings, ids) -> np.ndarray | None:
+    """Each flight's planned path length, drawn uniformly in trajectory.distance_m from (seed, flight_id)."""
+    if s.distance_m is None:
+        return None
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 0xD157))(placement.flight_keys(s.seed, ids))
+    u = np.asarray(jax.vmap(jax.random.uniform)(keys), np.float64)
+    lo, hi = s.distance_m
+    return lo + u * (hi - lo)
+
+
+def flight_durations(s: Settings, trajs, distances_m=None) -> np.ndarray:
+    """Seconds per flight: trajectory.duration_s, or whole loops (2π/ω each), or the time the
+    reference takes to cover the flight's drawn distance along its path."""
+    if s.duration_s is not None:
+        return np.full(len(trajs.radius_m), s.duration_s)
+    omega = np.asarray(trajs.omega_radps, np.float64)
+    if distances_m is not None:
+        r = np.asarray(trajs.radius_m, np.float64)
+        phase = [phase_for_length(k, d / ri) for k, d, ri in zip(np.asarray(trajs.kind), distances_m, r)]
+        return np.asarray(phase) / omega
+    return s.loops * 2 * np.pi / omega
+
+
+@dataclasses.dataclass
+class JobPlan:
+    """What the job flies, before anything is simulated: the terrain and every flight's reference."""
+
+    region: terrain.Region
+    hf: object  # Heightfield
+    ids: np.ndarray  # (n,) int64 flight ids
+    trajs: object  # Parametric or WaypointPath batch (NumPy)
+    info: dict  # placement / mission numbers (mean_agl_m, min_agl_m, ...)
+    durations: np.ndarray  # (n,) s
+    records: list  # manifest flight records
+    mission_block: dict | None
+    n_rows: np.ndarray  # (n,) rows per flight
+
+
+def plan_job(s: Settings, cfg: DictConfig) -> JobPlan:
+    """Load the terrain and place (or plan) every flight of the job."""
+    region = load_terrain(cfg)
+    hf = region.heightfield()
+    g = region.grid
+    log.info("terrain: %s → world grid %d × %d px at %.1f m (%.0f × %.0f m), %.0f-%.0f m AMSL, %d nodata filled; ortho %s",
+             region.source_dem, g.nx, g.ny, g.res_m, g.nx * g.res_m, g.ny * g.res_m, region.dem_m.min(),
+             region.dem_m.max(), region.nodata_filled, region.source_ortho or "shaded relief")
+    ids = s.first_flight_id + np.arange(s.num_flights, dtype=np.int64)
+    if s.mission is not None:
+        trajs, info, durations, records, mission_block = _plan_missions(s, region, ids)
+    else:
+        trajs, info, durations, records = _place_parametric(s, hf, ids)
+        mission_block = None
+    n_rows = np.floor(durations * s.row_rate_hz + 1e-6).astype(np.int64) + 1
+    return JobPlan(region, hf, ids, trajs, info, durations, records, mission_block, n_rows)
+
+
+def _plan_missions(s: Settings, region, ids):
+    """The mission flights: resolved against the DEM, cut at trajectory.duration_s."""
+    trajs, info, durations, records, mission_block = plan_flights(s.mission, region, s.seed, ids)
+    if s.duration_s is not None:
+        durations = np.minimum(durations, s.duration_s)
+    for w in mission_block["warnings"]:
+        log.warning("%s", w)
+    low = int((info["min_agl_m"] < 0).sum())
+    if low:
+        log.warning("%d of %d mission flights dip below the terrain along their reference (lowest %.1f m above "
+                    "it): they will crash; raise their altitudes or use terrain-relative ones", low, len(ids),
+                    float(info["min_agl_m"].min()))
+    log.info("mission %s: %d flight(s) of %.0f-%.0f s", mission_block["file"], len(ids), durations.min(), durations.max())
+    return trajs, info, durations, records, mission_block
+
+
+def _place_parametric(s: Settings, hf, ids):
+    """The parametric flights: placed with clearance, each as long as the config asks."""
+    trajs, info = placement.place_flights(s.seed, ids, hf, s.placement)
+    distances = flight_distances_m(s, ids)
+    durations = flight_durations(s, trajs, distances)
+    records = [mf.flight_record(i, ids[i], s.seed, trajs, info, durations[i]) for i in range(len(ids))]
+    if distances is not None:
+        for r, d in zip(records, distances):
+            r["planned_distance_m"] = float(d)
+    log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
+             s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
+    return trajs, info, durations, records

@@ -1,0 +1,194 @@
+"""Stage 5 of the job: the batch runner — every batch simulated on the device into a spool, then its
+frames rendered and its shards written, then the journal updated, with the stages overlapped.
+
+Streaming: batch k is rendered and written on one writer thread while the device simulates batch
+k+1; at most two batches are in flight (one simulating, one being written), so host memory is
+bounded by two batches' spools. Within a written batch the shard pool writes the Parquet shards
+while the batch renders and the PNG pool encodes; the journal lists a shard only once its frames
+are on disk too, so a killed run never trusts a shard whose frames are missing.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from rfodg_jax.core import sharding
+from rfodg_jax.dataset import columns as cols
+from rfodg_jax.dataset.atomic import write_json_atomic
+from rfodg_jax.dataset.spool import BatchSpool
+from rfodg_jax.job import assemble
+from rfodg_jax.job.batches import batch_chunks, batches, physics_of
+from rfodg_jax.job.output import spool_root
+from rfodg_jax.job.plan import JobPlan
+from rfodg_jax.job.settings import Settings
+from rfodg_jax.render import frames as frames_io
+from rfodg_jax.render import raymarch, stage, texture
+from rfodg_jax.sensors.camera import frame_rows
+
+log = logging.getLogger("rfodg_jax")
+
+
+class BatchRunner:
+    """Runs the job's batches into ``s.out_dir``, skipping the shards in ``done`` (a resumed run);
+    ``manifest`` is updated in place and written as the journal after every batch."""
+
+    def __init__(self, s: Settings, job: JobPlan, manifest: dict, flight_keys, looks, done: dict, stage_s: dict):
+        self.s, self.job, self.manifest, self.done = s, job, manifest, done
+        self.flight_keys, self.looks, self.stage_s = flight_keys, looks, stage_s
+        self.out = s.out_dir
+        self.tmp_root = spool_root(self.out)
+        model, cp = physics_of(s, job.hf)
+        # One batch spreads over every local device (flights split, terrain and model replicated);
+        # the compiled batch is padded to a multiple of the device count.
+        self.mesh = sharding.flight_mesh() if s.shard else None
+        self.render_stage = self.writer = self.fbar = None
+        if s.rendering:
+            self._start_rendering()
+        self.batches = batches(s)
+        self.B_dev = sharding.round_batch(self.batches[0][1] - self.batches[0][0], self.mesh)
+        self.model, self.hf_dev, self.cp = sharding.replicate((model, job.hf, cp), self.mesh)
+        self.shard_recs: dict = {}
+        self.flights_done = 0
+
+    def _start_rendering(self) -> None:
+        s, job = self.s, self.job
+        planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in job.n_rows))
+        chunk = stage.chunk_frames(s.render, s.sensors.camera, planned)
+        self.fbar = tqdm(total=planned, unit="frame", desc="frames", disable=not s.progress, dynamic_ncols=True,
+                         position=1)
+        self.writer = frames_io.FrameWriter(self.out, s.render.png_workers, s.render.png_compression,
+                                            max_pending=2 * chunk, on_done=self.fbar.update)
+        scene = raymarch.make_scene(job.hf, texture.texture_of(job.region))
+        self.render_stage = stage.RenderStage(s.render, s.sensors.camera, scene, raymarch.camera_for(s.sensors.camera),
+                                              self.writer, chunk, stage.default_vmap_frames(s.vmap_frames, chunk),
+                                              self.mesh)
+
+    def run(self) -> None:
+        s = self.s
+        log.info("simulating %d flights in %d batch(es) of %d on %s%s, %s, %s", s.num_flights, len(self.batches),
+                 self.batches[0][1] - self.batches[0][0], jax.default_backend(),
+                 f" × {sharding.device_count(self.mesh)} devices" if self.mesh is not None else "",
+                 "MJX" if s.engine == "mjx" else "closed-form rigid body",
+                 "MJX terrain contact" if s.terrain_contact else "height-query crash check")
+        self.bar = tqdm(total=int(self.job.n_rows.sum()), unit="row", unit_scale=True,
+                        desc="flights 0/%d" % s.num_flights, disable=not s.progress, dynamic_ncols=True)
+        self.finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rfodg-writer")
+        self.shard_pool = ThreadPoolExecutor(max_workers=s.shard_workers, thread_name_prefix="rfodg-shard")
+        try:
+            self._loop()
+        finally:
+            self.finisher.shutdown(wait=True)
+            self.shard_pool.shutdown(wait=True)
+            self.bar.close()
+            if self.writer is not None:
+                self.writer.close()
+                self.fbar.close()
+            shutil.rmtree(self.tmp_root, ignore_errors=True)
+        self.manifest["shards"] = self.shard_records()
+
+    def _loop(self) -> None:
+        pending = None
+        for b0, b1 in self.batches:
+            fps = self.s.flights_per_shard
+            shard_ranges = [(f0, min(f0 + fps, b1)) for f0 in range(b0, b1, fps)]
+            names = [f"shards/part-{f0 // fps:05d}.parquet" for f0, _ in shard_ranges]
+            if all(n in self.done for n in names):
+                if pending is not None:  # the manifest is the writer thread's while it writes
+                    pending.result()
+                    pending = None
+                self._restore(b0, b1, names)
+                continue
+            spool, crash_t = self._simulate(b0, b1)
+            if pending is not None:
+                try:
+                    pending.result()
+                except BaseException:
+                    spool.close()
+                    raise
+            pending = self.finisher.submit(self._finish, b0, b1, shard_ranges, names, spool, crash_t)
+        if pending is not None:
+            pending.result()
+
+    def _simulate(self, b0: int, b1: int) -> tuple[BatchSpool, np.ndarray]:
+        """The batch's rows into a spool on disk; returns it and each flight's crash time."""
+        n_rows = self.job.n_rows
+        T = int(n_rows[b0:b1].max())
+        t0 = time.time()
+        spool = BatchSpool(self.tmp_root / f"batch-{b0:08d}", b1 - b0, T, cols.SPOOL_DTYPES)
+        try:
+            states = None
+            for r0, n_valid, rows, states in batch_chunks(self.s, self.model, self.hf_dev, self.cp, self.job.trajs,
+                                                          self.flight_keys, b0, b1, self.B_dev, T, self.mesh):
+                spool.put(r0, cols.rows_to_columns(rows), n_valid)
+                self.bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
+            crash_t = np.asarray(states.crash_time_s)
+            self.stage_s["simulate"] += time.time() - t0
+            return spool, crash_t
+        except BaseException:
+            spool.close()
+            raise
+
+    def _finish(self, b0, b1, shard_ranges, names, spool, crash_t) -> None:
+        """Frames and shards of one simulated batch side by side, then the journal (on the writer thread)."""
+        try:
+            # Which rows get a frame is known before any is drawn, so the shards (their image_name
+            # column) are written while the batch renders.
+            t0 = time.time()
+            plan = self.render_stage.plan(spool, b1 - b0, self.job.n_rows[b0:b1]) if self.render_stage else {}
+            jobs = {name: self.shard_pool.submit(self._write_shard, spool, b0, f0, f1, name, crash_t, plan)
+                    for (f0, f1), name in zip(shard_ranges, names)}
+            try:
+                if self.render_stage is not None:
+                    self.render_stage.render_batch(spool, self.job.ids[b0:b1], plan, self.flight_keys[b0:b1],
+                                                   jax.tree_util.tree_map(lambda v: v[b0:b1], self.looks))
+                    self.stage_s["render"] += time.time() - t0
+                    t1 = time.time()
+                    self.writer.drain()
+                    self.stage_s["frames_wait"] += time.time() - t1
+                t1 = time.time()
+                recs = {name: job.result() for name, job in jobs.items()}
+                self.stage_s["shards_wait"] += time.time() - t1
+            finally:
+                for job in jobs.values():  # the spool must outlive every shard writer
+                    job.cancel()
+                    if not job.cancelled():
+                        job.exception()
+            self.shard_recs.update(recs)
+        finally:
+            spool.close()
+        self._flights_done(b1 - b0)
+        self.manifest["shards"] = self.shard_records()
+        write_json_atomic(self.out / "manifest.json", self.manifest)  # journal: a rerun resumes from here
+
+    def _write_shard(self, spool, b0, f0, f1, name, crash_t, plan) -> dict:
+        j = self.job
+        return assemble.write_flights_shard(
+            self.out, name, spool, f0 - b0, f1 - b0, j.ids[f0:f1], j.n_rows[f0:f1], self.s, j.region,
+            self.manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
+            {i - (f0 - b0): plan[i] for i in range(f0 - b0, f1 - b0) if i in plan})
+
+    def _restore(self, b0: int, b1: int, names: list) -> None:
+        """A batch an earlier run completed: its shard records, and its flights' results kept in them."""
+        by_id = {}
+        for n in names:
+            self.shard_recs[n] = self.done[n]
+            for fr in self.done[n].get("flight_results", []):
+                by_id[fr["flight_id"]] = fr
+        for f in self.manifest["flights"][b0:b1]:
+            f.update({k: v for k, v in by_id[f["flight_id"]].items() if k != "flight_id"})
+        self.bar.update(int(self.job.n_rows[b0:b1].sum()))
+        self._flights_done(b1 - b0)
+
+    def _flights_done(self, n: int) -> None:
+        self.flights_done += n
+        self.bar.set_description(f"flights {self.flights_done}/{self.s.num_flights}")
+
+    def shard_records(self) -> list:
+        return [self.shard_recs[k] for k in sorted(self.shard_recs)]

@@ -1,0 +1,37 @@
+"""The MuJoCo MJX engine (``physics.engine=mjx``, the default): the vehicle's MJCF
+(:mod:`rfodg_jax.physics.vehicle`) over the terrain's MJX heightfield, stepped by ``mjx.step``
+(Euler). With ``physics.terrain_contact=true`` MuJoCo collides the vehicle's sphere with the
+heightfield; otherwise the model has no contact pair and the rollout's height query is the crash
+check. MJX facts this relies on (hfield mapping, the accelerometer bug, costs): docs/mjx-notes.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rfodg_jax.core.heightfield import Heightfield
+from rfodg_jax.physics import vehicle
+from rfodg_jax.physics._mjx import mjx
+
+NAME = "mjx"
+DESCRIPTION = "mujoco-mjx"
+HAS_TERRAIN_CONTACT = True
+
+
+def build(params: vehicle.QuadrotorParams, hf: Heightfield, timestep_s: float, terrain_contact: bool) -> mjx.Model:
+    """The ``mjx.Model`` of the vehicle over the heightfield ``hf``."""
+    geo = vehicle.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m),
+                                           float(hf.dy_m))
+    return vehicle.build_model(params, geo, timestep_s, terrain_contact)[1]
+
+
+def make_data(model: mjx.Model) -> mjx.Data:
+    return mjx.make_data(model)
+
+
+def step(model: mjx.Model, d: mjx.Data) -> mjx.Data:
+    return mjx.step(model, d)
+
+
+def timestep_s(model: mjx.Model):
+    return model.opt.timestep
