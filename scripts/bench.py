@@ -32,22 +32,19 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from omegaconf import OmegaConf
 
-from rfodg_jax.physics import controller
-from rfodg_jax.terrain import default_region
-from rfodg_jax.flights import placement
-from rfodg_jax.physics import vehicle as quadrotor
-from rfodg_jax.physics import engines
-from rfodg_jax.physics import rollout
-from rfodg_jax.terrain import region as terrain
 from rfodg_jax.core.config import CONF_PATH
 from rfodg_jax.core.heightfield import height_at
+from rfodg_jax.core.math3d import rpy_to_quat_wxyz
+from rfodg_jax.flights import placement
+from rfodg_jax.flights.parametric import reference
+from rfodg_jax.physics import controller, engines, rollout
+from rfodg_jax.physics import vehicle as quadrotor
 from rfodg_jax.render import appearance, frames, raymarch, texture
 from rfodg_jax.sensors import suite
-from rfodg_jax.core.math3d import rpy_to_quat_wxyz
-from rfodg_jax.flights.parametric import reference
+from rfodg_jax.terrain import default_region
+from rfodg_jax.terrain import region as terrain
 
 CONF = CONF_PATH
 
@@ -72,15 +69,17 @@ def _sensors():
     return suite.SuiteConfig.from_cfg(OmegaConf.load(CONF / "sensors" / "default.yaml"), 200.0, 200.0)
 
 
-def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: float, repeats: int,
-                  engine: str = "mjx") -> dict:
+def bench_rollout(
+    region, batch: int, seconds: float, contact: bool, chunk_s: float, repeats: int, engine: str = "mjx"
+) -> dict:
     hf, vp, model = _vehicle(region, engine, contact)
     cp = controller.make_params(vp, controller.ControllerConfig())
     trajs, keys = _flights(hf, batch)
     n_rows = int(round(chunk_s * 200))
     sensors = _sensors()
-    sc = rollout.StepConfig(sensors=sensors, collision_radius_m=vp.collision_radius_m, engine=engine,
-                            terrain_contact=contact)
+    sc = rollout.StepConfig(
+        sensors=sensors, collision_radius_m=vp.collision_radius_m, engine=engine, terrain_contact=contact
+    )
     kw = dict(n_rows=n_rows)
     states = rollout.init_flights(model, cp, sc, trajs, keys)
     t0 = time.perf_counter()
@@ -107,12 +106,21 @@ def bench_rollout(region, batch: int, seconds: float, contact: bool, chunk_s: fl
     crashed = int(np.asarray(states.crashed).sum())
     wall, dev = float(np.median(times)), float(np.median(dev_times))
     steps = batch * n_chunks * n_rows
-    return {"bench": "rollout", "engine": engine, "batch": batch, "terrain_contact": contact,
-            "sim_seconds": n_chunks * chunk_s, "compile_s": round(compile_s, 2), "wall_s": round(wall, 3),
-            "steps_per_s": steps / wall, "rows_per_s": steps / wall, "rows_per_s_on_device": steps / dev,
-            "real_time_factor": batch * n_chunks * chunk_s / wall,
-            "row_bytes_to_host": int(sum(x.nbytes for x in jax.tree_util.tree_leaves(host)) / (batch * n_rows)),
-            "crashed": crashed}
+    return {
+        "bench": "rollout",
+        "engine": engine,
+        "batch": batch,
+        "terrain_contact": contact,
+        "sim_seconds": n_chunks * chunk_s,
+        "compile_s": round(compile_s, 2),
+        "wall_s": round(wall, 3),
+        "steps_per_s": steps / wall,
+        "rows_per_s": steps / wall,
+        "rows_per_s_on_device": steps / dev,
+        "real_time_factor": batch * n_chunks * chunk_s / wall,
+        "row_bytes_to_host": int(sum(x.nbytes for x in jax.tree_util.tree_leaves(host)) / (batch * n_rows)),
+        "crashed": crashed,
+    }
 
 
 FREE_BODY_MJCF = """<mujoco><option timestep="0.005" integrator="Euler"/><worldbody><body pos="0 0 100">
@@ -141,6 +149,7 @@ def bench_breakdown(region, batch: int, steps: int, repeats: int, engine: str) -
             ref = reference(tr, i.astype(jnp.float32) * dt)
             u = controller.control(cp, ref, d.qpos[0:3], d.qpos[3:7], d.qvel[0:3], d.qvel[3:6])
             return step(model, d.replace(ctrl=u))
+
         return jax.vmap(one)(trajs, c)
 
     def with_sensors(c, i):
@@ -149,17 +158,24 @@ def bench_breakdown(region, batch: int, steps: int, repeats: int, engine: str) -
             u = controller.control(cp, ref, d.qpos[0:3], d.qpos[3:7], d.qvel[0:3], d.qvel[3:6])
             new = step(model, d.replace(ctrl=u))
             return new, suite.step(sensors, hf, st, i, d.qpos, d.qvel, new.qpos, new.qvel, new.qacc)
+
         return jax.vmap(one)(trajs, *c)
 
     def flight_step(c, i):  # + crash check and the row's height queries (the row itself is dropped)
         fs = functools.partial(rollout.flight_step, model, hf, cp, sc)
         return jax.vmap(lambda tr, st: fs(tr, st, i)[0])(trajs, c)
 
-    parts = [("physics", physics, states.data), ("+controller", with_controller, states.data),
-             ("+sensors", with_sensors, (states.data, states.sensors)), ("+crash check", flight_step, states)]
+    parts = [
+        ("physics", physics, states.data),
+        ("+controller", with_controller, states.data),
+        ("+sensors", with_sensors, (states.data, states.sensors)),
+        ("+crash check", flight_step, states),
+    ]
     if engine == "mjx":
-        from rfodg_jax.physics._mjx import mjx
         import mujoco
+
+        from rfodg_jax.physics._mjx import mjx
+
         m0 = mjx.put_model(mujoco.MjModel.from_xml_string(FREE_BODY_MJCF))
         d0 = jax.vmap(lambda _: mjx.make_data(m0))(jnp.arange(batch))
         parts.insert(0, ("bare MJX free body", lambda c, i: jax.vmap(lambda d: mjx.step(m0, d))(c), d0))
@@ -175,8 +191,18 @@ def bench_breakdown(region, batch: int, steps: int, repeats: int, engine: str) -
             jax.block_until_ready(run(carry))
             times.append(time.perf_counter() - t0)
         wall = float(np.median(times))
-        out.append({"bench": "breakdown", "engine": engine, "part": name, "batch": batch, "steps": steps,
-                    "compile_s": round(compile_s, 2), "wall_s": round(wall, 4), "steps_per_s": batch * steps / wall})
+        out.append(
+            {
+                "bench": "breakdown",
+                "engine": engine,
+                "part": name,
+                "batch": batch,
+                "steps": steps,
+                "compile_s": round(compile_s, 2),
+                "wall_s": round(wall, 4),
+                "steps_per_s": batch * steps / wall,
+            }
+        )
     return out
 
 
@@ -186,18 +212,22 @@ def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: b
     scene = raymarch.make_scene(hf, texture.texture_of(region))
     cam_cfg = suite.SuiteConfig.from_cfg(OmegaConf.load(CONF / "sensors" / "default.yaml"), 200.0, 200.0).camera
     cam = raymarch.camera_for(cam_cfg)
-    cfg = raymarch.RenderConfig.from_cfg(OmegaConf.merge(OmegaConf.load(CONF / "render" / "default.yaml"), {"march": march}))
+    cfg = raymarch.RenderConfig.from_cfg(
+        OmegaConf.merge(OmegaConf.load(CONF / "render" / "default.yaml"), {"march": march})
+    )
     rng = np.random.default_rng(0)
     x0, y0, x1, y1 = hf.bounds_m()
     x, y = rng.uniform(x0 + 300, x1 - 300, n_frames), rng.uniform(y0 + 300, y1 - 300, n_frames)
-    z = np.asarray(height_at(hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + rng.uniform(40, 110, n_frames)
+    z = np.asarray(height_at(hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + rng.uniform(
+        40, 110, n_frames
+    )
     r, pch, yaw = rng.normal(0, 0.05, n_frames), rng.normal(0, 0.05, n_frames), rng.uniform(0, 2 * np.pi, n_frames)
     q = rpy_to_quat_wxyz(r, pch, yaw)
     p = jnp.asarray(np.c_[x, y, z], jnp.float32)
     q = jnp.asarray(q, jnp.float32)
     looks = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n_frames,)), appearance.to_internal({}))
     keys = jax.random.split(jax.random.PRNGKey(0), n_frames)
-    call = lambda: raymarch.render_frames(cfg, scene, cam, p, q, looks, keys, vmap_frames=vmap_frames)  # noqa: E731
+    call = lambda: raymarch.render_frames(cfg, scene, cam, p, q, looks, keys, vmap_frames=vmap_frames)
     t0 = time.perf_counter()
     jax.block_until_ready(call())
     compile_s = time.perf_counter() - t0
@@ -207,8 +237,15 @@ def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: b
         jax.block_until_ready(call())
         times.append(time.perf_counter() - t0)
     render_s = float(np.median(times))
-    out = {"bench": "render", "batch": n_frames, "vmap_frames": vmap_frames, "march": march, "compile_s": round(compile_s, 2),
-           "wall_s": round(render_s, 3), "frames_per_s": n_frames / render_s}
+    out = {
+        "bench": "render",
+        "batch": n_frames,
+        "vmap_frames": vmap_frames,
+        "march": march,
+        "compile_s": round(compile_s, 2),
+        "wall_s": round(render_s, 3),
+        "frames_per_s": n_frames / render_s,
+    }
     if write:  # device → host copy, then PNG encoding in the job's worker pool, to a temporary folder
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
@@ -219,8 +256,14 @@ def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: b
                 w.drain()
             wall = time.perf_counter() - t0
             size = sum(f.stat().st_size for f in Path(d, "f").iterdir())
-        out.update({"render_png_wall_s": round(wall, 3), "render_png_frames_per_s": n_frames / wall,
-                    "png_kb_per_frame": size / n_frames / 1024, "png_workers": cfg.png_workers or os.cpu_count()})
+        out.update(
+            {
+                "render_png_wall_s": round(wall, 3),
+                "render_png_frames_per_s": n_frames / wall,
+                "png_kb_per_frame": size / n_frames / 1024,
+                "png_workers": cfg.png_workers or os.cpu_count(),
+            }
+        )
     return out
 
 
@@ -252,8 +295,15 @@ class _RssSampler:
 def bench_e2e(flights: int, seconds: float, overrides=()) -> dict:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "ds"
-        cmd = [sys.executable, str(Path(__file__).with_name("generate.py")), f"trajectory.num_flights={flights}",
-               f"trajectory.duration_s={seconds}", f"output.dir={out}", "output.progress=false", *overrides]
+        cmd = [
+            sys.executable,
+            str(Path(__file__).with_name("generate.py")),
+            f"trajectory.num_flights={flights}",
+            f"trajectory.duration_s={seconds}",
+            f"output.dir={out}",
+            "output.progress=false",
+            *overrides,
+        ]
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         sampled = _RssSampler(proc.pid)
@@ -268,14 +318,27 @@ def bench_e2e(flights: int, seconds: float, overrides=()) -> dict:
     peak_kb = usage.ru_maxrss  # includes short spikes at start-up (XLA, CUDA); the sampled figure is the working set
     rows = m["summary"]["rows"]
     cfg = m["config"]
-    return {"bench": "e2e", "engine": cfg["physics"].get("engine", "mjx"), "overrides": list(overrides),
-            "png_compression": cfg["render"]["png_compression"], "stage_s": m["summary"]["stage_s"],
-            "batch": flights, "sim_seconds": seconds, "wall_s": round(wall, 2),
-            "job_s": m["summary"]["wall_time_s"], "rows_per_s": rows / wall, "rows": rows,
-            "frames": m["summary"]["frames"], "frames_per_s": m["summary"]["frames"] / wall,
-            "shard_bytes_per_row": size / rows, "dataset_mb": total / 2**20, "peak_host_mb": sampled.peak_mb, "ru_maxrss_mb": peak_kb / 1024,
-            "peak_device_mb": m["summary"].get("device_memory_peak_mb"),
-            "real_time_factor": flights * seconds / wall}
+    return {
+        "bench": "e2e",
+        "engine": cfg["physics"].get("engine", "mjx"),
+        "overrides": list(overrides),
+        "png_compression": cfg["render"]["png_compression"],
+        "stage_s": m["summary"]["stage_s"],
+        "batch": flights,
+        "sim_seconds": seconds,
+        "wall_s": round(wall, 2),
+        "job_s": m["summary"]["wall_time_s"],
+        "rows_per_s": rows / wall,
+        "rows": rows,
+        "frames": m["summary"]["frames"],
+        "frames_per_s": m["summary"]["frames"] / wall,
+        "shard_bytes_per_row": size / rows,
+        "dataset_mb": total / 2**20,
+        "peak_host_mb": sampled.peak_mb,
+        "ru_maxrss_mb": peak_kb / 1024,
+        "peak_device_mb": m["summary"].get("device_memory_peak_mb"),
+        "real_time_factor": flights * seconds / wall,
+    }
 
 
 def scaling_grid(flights: int, seconds: float) -> list[tuple[str, float, list]]:
@@ -286,8 +349,20 @@ def scaling_grid(flights: int, seconds: float) -> list[tuple[str, float, list]]:
     runs += [("camera_hz", hz, [f"sensors.camera.rate_hz={hz}"]) for hz in (0.5, 2.0)]
     for w in (160, 640):
         h, f = w * 3 // 4, 277.19 * w / 320
-        runs.append(("image_px", w * h, [f"sensors.camera.width={w}", f"sensors.camera.height={h}", f"sensors.camera.fx={f}",
-                                         f"sensors.camera.fy={f}", f"sensors.camera.cx={w / 2}", f"sensors.camera.cy={h / 2}"]))
+        runs.append(
+            (
+                "image_px",
+                w * h,
+                [
+                    f"sensors.camera.width={w}",
+                    f"sensors.camera.height={h}",
+                    f"sensors.camera.fx={f}",
+                    f"sensors.camera.fy={f}",
+                    f"sensors.camera.cx={w / 2}",
+                    f"sensors.camera.cy={h / 2}",
+                ],
+            )
+        )
     return runs
 
 
@@ -295,19 +370,27 @@ def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[d
     """What the host allows, measured here: pyarrow's Parquet write rate for a table of the shards'
     schema, OpenCV's PNG encode rate for real 320×240 frames of the default region (one core and
     all cores), and the device→host copy rate."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import cv2
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from concurrent.futures import ThreadPoolExecutor
 
-    from rfodg_jax.dataset.columns import PAPER_COLUMNS, EXTRA_COLUMNS, schema
+    from rfodg_jax.dataset.columns import EXTRA_COLUMNS, PAPER_COLUMNS, schema
 
     rng = np.random.default_rng(0)
     names = [c for c in PAPER_COLUMNS + EXTRA_COLUMNS if c not in ("image_name", "depth_name")]
     sch = schema(names)
-    cols = {f.name: (np.arange(n_rows) // 12000 if f.name == "flight_id" else
-                     rng.random(n_rows) > 0.99 if pa.types.is_boolean(f.type) else
-                     rng.standard_normal(n_rows).astype(f.type.to_pandas_dtype())) for f in sch}
+    cols = {
+        f.name: (
+            np.arange(n_rows) // 12000
+            if f.name == "flight_id"
+            else rng.random(n_rows) > 0.99
+            if pa.types.is_boolean(f.type)
+            else rng.standard_normal(n_rows).astype(f.type.to_pandas_dtype())
+        )
+        for f in sch
+    }
     table = pa.Table.from_pydict(cols, schema=sch)
     out = []
     with tempfile.TemporaryDirectory() as d:
@@ -319,32 +402,54 @@ def bench_ceilings(region, n_rows: int = 200_000, n_frames: int = 256) -> list[d
     img = region.ortho_rgb
     ys = rng.integers(0, img.shape[0] - 240, n_frames)
     xs = rng.integers(0, img.shape[1] - 320, n_frames)
-    frames_ = [np.ascontiguousarray(img[y:y + 240, x:x + 320]) for y, x in zip(ys, xs)]
-    enc = lambda f: cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1]  # noqa: E731  the job's default level
+    frames_ = [np.ascontiguousarray(img[y : y + 240, x : x + 320]) for y, x in zip(ys, xs)]
+    enc = lambda f: cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1]
     t0 = time.perf_counter()
     for f in frames_[:64]:
         enc(f)
     one = 64 / (time.perf_counter() - t0)
     cores = len(os.sched_getaffinity(0))
     out.append({"bench": "ceiling", "what": "png_encode_frames_per_s_one_core", "value": one})
-    # all cores at each level: the job's default (1) and the cheaper or denser containers a training pipeline can choose: PNG effort (render.png_compression) and raw arrays
+    # all cores at each level: the job's default (1) and the cheaper or denser containers a training pipeline can
+    # choose: PNG effort (render.png_compression) and raw arrays
     for level in (0, 1, 3, 6):
         with ThreadPoolExecutor(cores) as pool:
             t0 = time.perf_counter()
-            sizes = list(pool.map(lambda f: cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, level])[1].size, frames_))
-            out.append({"bench": "ceiling", "what": f"png{level}_frames_per_s_all_cores", "cores": cores,
-                        "value": n_frames / (time.perf_counter() - t0), "kb_per_frame": float(np.mean(sizes)) / 1024})
+            sizes = list(
+                pool.map(lambda f: cv2.imencode(".png", f, [cv2.IMWRITE_PNG_COMPRESSION, level])[1].size, frames_)
+            )
+            out.append(
+                {
+                    "bench": "ceiling",
+                    "what": f"png{level}_frames_per_s_all_cores",
+                    "cores": cores,
+                    "value": n_frames / (time.perf_counter() - t0),
+                    "kb_per_frame": float(np.mean(sizes)) / 1024,
+                }
+            )
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         np.save(Path(d) / "frames.npy", np.stack(frames_))
-        out.append({"bench": "ceiling", "what": "raw_npy_frames_per_s", "value": n_frames / (time.perf_counter() - t0),
-                    "kb_per_frame": 240 * 320 * 3 / 1024})
+        out.append(
+            {
+                "bench": "ceiling",
+                "what": "raw_npy_frames_per_s",
+                "value": n_frames / (time.perf_counter() - t0),
+                "kb_per_frame": 240 * 320 * 3 / 1024,
+            }
+        )
     if jax.default_backend() != "cpu":  # on the CPU the "copy" is a view
         x = jnp.ones((64, 1024, 1024), jnp.float32)  # 256 MB
         x.block_until_ready()
         t0 = time.perf_counter()
         np.asarray(x)
-        out.append({"bench": "ceiling", "what": "device_to_host_GB_per_s", "value": x.nbytes / 1e9 / (time.perf_counter() - t0)})
+        out.append(
+            {
+                "bench": "ceiling",
+                "what": "device_to_host_GB_per_s",
+                "value": x.nbytes / 1e9 / (time.perf_counter() - t0),
+            }
+        )
     return out
 
 
@@ -353,8 +458,9 @@ def bench_evaluate(dataset: Path, sift_frames: int) -> dict:
     from rfodg_jax.evaluation.run import evaluate
 
     with tempfile.TemporaryDirectory() as d:
-        cfg = EvalConfig.from_cfg(OmegaConf.create({"out": d, "progress": False,
-                                                    "sift": {"frames_per_flight": sift_frames}}))
+        cfg = EvalConfig.from_cfg(
+            OmegaConf.create({"out": d, "progress": False, "sift": {"frames_per_flight": sift_frames}})
+        )
         t0 = time.perf_counter()
         res = evaluate(dataset, cfg)
         wall = time.perf_counter() - t0
@@ -362,9 +468,18 @@ def bench_evaluate(dataset: Path, sift_frames: int) -> dict:
     n = m["aggregate"]["flights"]
     rows = sum(f["alignment"]["rows_compared"] for f in m["flights"])
     i2m = m["aggregate"]["image_to_map"] or {}
-    return {"bench": "evaluate", "batch": n, "dataset": str(dataset), "sift_frames_per_flight": sift_frames,
-            "frames_registered": i2m.get("registered", 0), "frames_tried": i2m.get("frames", 0), "wall_s": round(wall, 2),
-            "flights_per_s": n / wall, "rows_per_s": rows / wall, "projected_1000_flights_s": round(1000 * wall / n, 1)}
+    return {
+        "bench": "evaluate",
+        "batch": n,
+        "dataset": str(dataset),
+        "sift_frames_per_flight": sift_frames,
+        "frames_registered": i2m.get("registered", 0),
+        "frames_tried": i2m.get("frames", 0),
+        "wall_s": round(wall, 2),
+        "flights_per_s": n / wall,
+        "rows_per_s": rows / wall,
+        "projected_1000_flights_s": round(1000 * wall / n, 1),
+    }
 
 
 def main():
@@ -374,24 +489,46 @@ def main():
     ap.add_argument("--chunk-s", type=float, default=5.0)
     ap.add_argument("--contact", choices=["off", "on", "both"], default="both")
     ap.add_argument("--contact-max-batch", type=int, default=1 << 30, help="skip contact runs above this batch")
-    ap.add_argument("--engines", nargs="*", default=["mjx", "rigid_body"], choices=["mjx", "rigid_body"],
-                    help="physics engines for the rollout (terrain contact is MJX's only)")
+    ap.add_argument(
+        "--engines",
+        nargs="*",
+        default=["mjx", "rigid_body"],
+        choices=["mjx", "rigid_body"],
+        help="physics engines for the rollout (terrain contact is MJX's only)",
+    )
     ap.add_argument("--breakdown", type=int, nargs="*", default=[], help="batch sizes for the per-part step costs")
     ap.add_argument("--breakdown-steps", type=int, default=400)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--render-batches", type=int, nargs="*", default=[64, 256], help="frame counts for the renderer")
-    ap.add_argument("--render-vmap", type=int, default=None,
-                    help="frames side by side (default: 1 on CPU, min(batch, 1024) on GPU)")
+    ap.add_argument(
+        "--render-vmap", type=int, default=None, help="frames side by side (default: 1 on CPU, min(batch, 1024) on GPU)"
+    )
     ap.add_argument("--no-png", action="store_true", help="renderer alone, without the PNG writing run")
-    ap.add_argument("--render-march", nargs="*", default=["auto"], choices=["auto", "early_exit", "unrolled"],
-                    help="ray-march loop forms to time (render.march)")
+    ap.add_argument(
+        "--render-march",
+        nargs="*",
+        default=["auto"],
+        choices=["auto", "early_exit", "unrolled"],
+        help="ray-march loop forms to time (render.march)",
+    )
     ap.add_argument("--e2e", type=int, nargs="*", default=[], help="flight counts for end-to-end runs to disk")
     ap.add_argument("--e2e-seconds", type=float, default=60.0)
-    ap.add_argument("--e2e-set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="extra overrides for every end-to-end run, e.g. physics.engine=rigid_body")
-    ap.add_argument("--scaling", type=float, nargs=2, default=None, metavar=("FLIGHTS", "SECONDS"),
-                    help="end-to-end runs varying flights, duration, frame rate and image size one at a time "
-                         "around this base job (for scripts/plot_scaling.py)")
+    ap.add_argument(
+        "--e2e-set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra overrides for every end-to-end run, e.g. physics.engine=rigid_body",
+    )
+    ap.add_argument(
+        "--scaling",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("FLIGHTS", "SECONDS"),
+        help="end-to-end runs varying flights, duration, frame rate and image size one at a time "
+        "around this base job (for scripts/plot_scaling.py)",
+    )
     ap.add_argument("--evaluate", type=Path, nargs="*", default=[], help="datasets to time rfodg-evaluate on")
     ap.add_argument("--no-ceilings", action="store_true", help="skip the host ceilings (Parquet, PNG, device→host)")
     ap.add_argument("--json", type=Path, default=Path("bench_results") / f"bench-{platform.node()}.json")
@@ -404,8 +541,11 @@ def main():
     class Results(list):  # every result is on disk as soon as it is measured (a run cut short keeps them)
         def append(self, r):
             super().append(r)
-            a.json.write_text(json.dumps({"device": device_name(), "jax": jax.__version__, "partial": True,
-                                          "results": list(self)}, indent=1))
+            a.json.write_text(
+                json.dumps(
+                    {"device": device_name(), "jax": jax.__version__, "partial": True, "results": list(self)}, indent=1
+                )
+            )
 
     results = Results()
     modes = {"off": [False], "on": [True], "both": [False, True]}[a.contact]
@@ -421,19 +561,28 @@ def main():
                     continue
                 r = bench_rollout(region, b, a.seconds, contact, a.chunk_s, a.repeats, engine)
                 results.append(r)
-                print(f"  rollout {engine} batch={b:>6} contact={contact!s:5} {r['steps_per_s']:.3g} steps/s "
-                      f"({r['rows_per_s_on_device']:.3g} on the device; compile {r['compile_s']} s)", flush=True)
+                print(
+                    f"  rollout {engine} batch={b:>6} contact={contact!s:5} {r['steps_per_s']:.3g} steps/s "
+                    f"({r['rows_per_s_on_device']:.3g} on the device; compile {r['compile_s']} s)",
+                    flush=True,
+                )
     for n in a.render_batches:
         for march in a.render_march:
             v = a.render_vmap or (1 if jax.default_backend() == "cpu" else min(n, 1024))
             r = bench_render(region, n, v, a.repeats, not a.no_png, march)
             results.append(r)
-            print(f"  render frames={n} march={march} {r['frames_per_s']:.3g} frames/s, with PNG "
-                  f"{r.get('render_png_frames_per_s', float('nan')):.3g}", flush=True)
+            print(
+                f"  render frames={n} march={march} {r['frames_per_s']:.3g} frames/s, with PNG "
+                f"{r.get('render_png_frames_per_s', float('nan')):.3g}",
+                flush=True,
+            )
     for n in a.e2e:
         r = bench_e2e(n, a.e2e_seconds, a.e2e_set)
         results.append(r)
-        print(f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s {r['frames_per_s']:.3g} frames/s wall {r['wall_s']} s", flush=True)
+        print(
+            f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s {r['frames_per_s']:.3g} frames/s wall {r['wall_s']} s",
+            flush=True,
+        )
 
     if a.scaling:
         base_n, base_s = int(a.scaling[0]), a.scaling[1]
@@ -466,8 +615,11 @@ def main():
         for k in (0, 4):
             r = bench_evaluate(ds, k)
             results.append(r)
-            print(f"  evaluate {ds.name} sift={k}/flight {r['flights_per_s']:.3g} flights/s, 1000 flights ≈ "
-                  f"{r['projected_1000_flights_s']} s", flush=True)
+            print(
+                f"  evaluate {ds.name} sift={k}/flight {r['flights_per_s']:.3g} flights/s, 1000 flights ≈ "
+                f"{r['projected_1000_flights_s']} s",
+                flush=True,
+            )
 
     dev = device_name()
     print(f"\ndevice: {dev}   jax {jax.__version__}   host cores: {len(os.sched_getaffinity(0))}")
@@ -475,31 +627,46 @@ def main():
     if bd:
         print(f"{'breakdown':10} {'engine':>10} {'batch':>7} {'part':>20} {'steps/s':>10} {'compile s':>9}")
         for r in bd:
-            print(f"{'':10} {r['engine']:>10} {r['batch']:>7} {r['part']:>20} {r['steps_per_s']:>10.3g} {r['compile_s']:>9}")
-    print(f"{'bench':8} {'engine':>10} {'batch':>7} {'contact':>7} {'rows/s':>10} {'on device':>10} {'RTF':>9} {'compile s':>9} {'wall s':>7}")
+            print(
+                f"{'':10} {r['engine']:>10} {r['batch']:>7} {r['part']:>20} {r['steps_per_s']:>10.3g} {r['compile_s']:>9}"
+            )
+    print(
+        f"{'bench':8} {'engine':>10} {'batch':>7} {'contact':>7} {'rows/s':>10} {'on device':>10} {'RTF':>9} {'compile s':>9} {'wall s':>7}"
+    )
     for r in (r for r in results if r["bench"] in ("rollout", "e2e")):
-        print(f"{r['bench']:8} {r.get('engine', '-'):>10} {r['batch']:>7} {str(r.get('terrain_contact', '-')):>7} "
-              f"{r['rows_per_s']:>10.3g} {r.get('rows_per_s_on_device', float('nan')):>10.3g} "
-              f"{r.get('real_time_factor', float('nan')):>9.3g} {r.get('compile_s', '-')!s:>9} {r['wall_s']:>7}")
+        print(
+            f"{r['bench']:8} {r.get('engine', '-'):>10} {r['batch']:>7} {r.get('terrain_contact', '-')!s:>7} "
+            f"{r['rows_per_s']:>10.3g} {r.get('rows_per_s_on_device', float('nan')):>10.3g} "
+            f"{r.get('real_time_factor', float('nan')):>9.3g} {r.get('compile_s', '-')!s:>9} {r['wall_s']:>7}"
+        )
     rr = [r for r in results if r["bench"] == "render"]
     if rr:
-        print(f"\n{'render':8} {'frames':>7} {'vmap':>5} {'march':>10} {'frames/s':>10} {'+PNG f/s':>9} {'KB/frame':>8} {'compile s':>9}")
+        print(
+            f"\n{'render':8} {'frames':>7} {'vmap':>5} {'march':>10} {'frames/s':>10} {'+PNG f/s':>9} {'KB/frame':>8} {'compile s':>9}"
+        )
         for r in rr:
-            print(f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['march']:>10} {r['frames_per_s']:>10.3g} "
-                  f"{r.get('render_png_frames_per_s', float('nan')):>9.3g} {r.get('png_kb_per_frame', float('nan')):>8.1f} {r['compile_s']:>9}")
+            print(
+                f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['march']:>10} {r['frames_per_s']:>10.3g} "
+                f""
+                f"{r.get('render_png_frames_per_s', float('nan')):>9.3g} {r.get('png_kb_per_frame', float('nan')):>8.1f} {r['compile_s']:>9}"
+            )
     if ceilings:
         print("\nhost ceilings: " + ", ".join(f"{k} {v['value']:.3g}" for k, v in ceilings.items()))
         for r in (r for r in results if "frames_fraction_of_png_ceiling" in r):
-            print(f"  e2e flights={r['batch']}: frames {r['frames_fraction_of_png_ceiling']:.0%} of the PNG ceiling, rows "
-                  f"{r['rows_fraction_of_parquet_ceiling']:.0%} of the Parquet ceiling; the host's least time for its "
-                  f"frames and rows is {r['fraction_of_host_ceiling']:.0%} of the job's time after set-up "
-                  f"(stages {r['stage_s']})")
+            print(
+                f"  e2e flights={r['batch']}: frames {r['frames_fraction_of_png_ceiling']:.0%} of the PNG ceiling, rows "
+                f"{r['rows_fraction_of_parquet_ceiling']:.0%} of the Parquet ceiling; the host's least time for its "
+                f"frames and rows is {r['fraction_of_host_ceiling']:.0%} of the job's time after set-up "
+                f"(stages {r['stage_s']})"
+            )
     ev = [r for r in results if r["bench"] == "evaluate"]
     if ev:
         print(f"\n{'evaluate':8} {'flights':>7} {'SIFT/fl':>7} {'flights/s':>9} {'rows/s':>9} {'1000 fl s':>9}")
         for r in ev:
-            print(f"{'':8} {r['batch']:>7} {r['sift_frames_per_flight']:>7} {r['flights_per_s']:>9.3g} {r['rows_per_s']:>9.3g} "
-                  f"{r['projected_1000_flights_s']:>9}")
+            print(
+                f"{'':8} {r['batch']:>7} {r['sift_frames_per_flight']:>7} {r['flights_per_s']:>9.3g} {r['rows_per_s']:>9.3g} "
+                f"{r['projected_1000_flights_s']:>9}"
+            )
     a.json.write_text(json.dumps({"device": dev, "jax": jax.__version__, "results": list(results)}, indent=1))
     print(f"\nwrote {a.json}")
 

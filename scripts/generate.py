@@ -1,9 +1,9 @@
 #!/usr/bin/env python
 """Generate a dataset (the main job). Same as the ``rfodg-generate`` console script.
 
-    python scripts/generate.py                                   # default region, 64 flights
-    python scripts/generate.py trajectory.num_flights=4096 output.dir=/data/x
-    python scripts/generate.py terrain.dem=path/to/dem.tif terrain.ortho=path/to/ortho.tif
+python scripts/generate.py                                   # default region, 64 flights
+python scripts/generate.py trajectory.num_flights=4096 output.dir=/data/x
+python scripts/generate.py terrain.dem=path/to/dem.tif terrain.ortho=path/to/ortho.tif
 """
 
 from rfodg_jax.job.cli import main

@@ -41,8 +41,15 @@ def write_tif(path, data, crs="EPSG:4326", transform=None, nodata=None, dtype=No
         arr = arr[None]
     dtype = dtype or arr.dtype.name
     transform = transform or from_origin(40.0, 21.3, 1 / 3600, 1 / 3600)
-    profile = dict(driver="GTiff", width=arr.shape[2], height=arr.shape[1], count=arr.shape[0], dtype=dtype,
-                   transform=transform, nodata=nodata)
+    profile = dict(
+        driver="GTiff",
+        width=arr.shape[2],
+        height=arr.shape[1],
+        count=arr.shape[0],
+        dtype=dtype,
+        transform=transform,
+        nodata=nodata,
+    )
     if crs is not None:
         profile["crs"] = crs
     with rasterio.open(path, "w", **profile) as ds:
@@ -83,11 +90,22 @@ def sim(tmp_path_factory):
     region = terrain.load_region(dem)
     hf = region.heightfield()
     vp = quadrotor.QuadrotorParams()
-    geo = quadrotor.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m), float(hf.dy_m))
+    geo = quadrotor.HfieldGeometry.from_grid(
+        np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m), float(hf.dy_m)
+    )
     mj, model = quadrotor.build_model(vp, geo, 0.005, False)
     cp = controller.make_params(vp, controller.ControllerConfig())
-    return {"region": region, "hf": hf, "vehicle": vp, "geo": geo, "mj": mj, "model": model, "cp": cp, "dem": dem,
-            "sensors": sensor_suite()}
+    return {
+        "region": region,
+        "hf": hf,
+        "vehicle": vp,
+        "geo": geo,
+        "mj": mj,
+        "model": model,
+        "cp": cp,
+        "dem": dem,
+        "sensors": sensor_suite(),
+    }
 
 
 def sensor_config(**overrides):
@@ -112,11 +130,22 @@ BATCH = 8
 CHUNK = 400
 
 # A tiny job: 6 flights of 3 s in shards of 4 (two shards), quiet.
-TINY = ["trajectory.num_flights=6", "trajectory.duration_s=3", "output.flights_per_shard=4", "physics.batch_size=4",
-        "physics.chunk_s=1", "output.progress=false"]
+TINY = [
+    "trajectory.num_flights=6",
+    "trajectory.duration_s=3",
+    "output.flights_per_shard=4",
+    "physics.batch_size=4",
+    "physics.chunk_s=1",
+    "output.progress=false",
+]
 # ... with frames, depth (at 2 mm, so the default heights fit 16 bits) and two appearance variations.
-FRAMES = [*TINY, "render.depth=true", "render.depth_scale_m=0.002", "render.appearance.sun.enabled=true",
-          "render.appearance.noise.enabled=true"]
+FRAMES = [
+    *TINY,
+    "render.depth=true",
+    "render.depth_scale_m=0.002",
+    "render.appearance.sun.enabled=true",
+    "render.appearance.noise.enabled=true",
+]
 
 
 def cfg(*overrides):
@@ -139,8 +168,9 @@ def rendered(tmp_path_factory, default_region):
     return out
 
 
-def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None, sensors=None, seed=0, wind_cfg=None,
-                engine="mjx"):
+def run_flights(
+    sim, trajs, seconds: float, terrain_contact=False, model=None, sensors=None, seed=0, wind_cfg=None, engine="mjx"
+):
     """Fly a batch of BATCH trajectories for ``seconds`` at 200 Hz; returns rows as NumPy (T, B, ...)."""
     import jax
     import jax.numpy as jnp
@@ -150,16 +180,22 @@ def run_flights(sim, trajs, seconds: float, terrain_contact=False, model=None, s
     from rfodg_jax.physics.wind import WindConfig
 
     model = sim["model"] if model is None else model
-    sc = rollout.StepConfig(sensors=sim["sensors"] if sensors is None else sensors,
-                            collision_radius_m=sim["vehicle"].collision_radius_m,
-                            touch_tolerance_m=0.05 if terrain_contact else 0.0, engine=engine,
-                            terrain_contact=terrain_contact, wind=WindConfig() if wind_cfg is None else wind_cfg)
+    sc = rollout.StepConfig(
+        sensors=sim["sensors"] if sensors is None else sensors,
+        collision_radius_m=sim["vehicle"].collision_radius_m,
+        touch_tolerance_m=0.05 if terrain_contact else 0.0,
+        engine=engine,
+        terrain_contact=terrain_contact,
+        wind=WindConfig() if wind_cfg is None else wind_cfg,
+    )
     trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
     states = rollout.init_flights(model, sim["cp"], sc, trajs, flight_keys(seed, np.arange(BATCH)))
     n = int(round(seconds * 200)) + 1
     out = []
     for r0 in range(0, n, CHUNK):
-        states, rows = rollout.simulate_chunk(model, sim["hf"], sim["cp"], trajs, states, jnp.int32(r0), sc, n_rows=CHUNK)
+        states, rows = rollout.simulate_chunk(
+            model, sim["hf"], sim["cp"], trajs, states, jnp.int32(r0), sc, n_rows=CHUNK
+        )
         out.append(jax.tree_util.tree_map(np.asarray, rows))
     rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *out)
     return rows, jax.tree_util.tree_map(np.asarray, states)

@@ -13,6 +13,8 @@ import pytest
 import rasterio
 from conftest import TINY, cfg
 
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.dataset.poses import mount, rotations
 from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
 from rfodg_jax.evaluation import image_to_map, reference
 from rfodg_jax.evaluation.cli import main as evaluate_main
@@ -20,8 +22,6 @@ from rfodg_jax.evaluation.config import EvalConfig
 from rfodg_jax.evaluation.geometry import world_heightfield
 from rfodg_jax.evaluation.run import evaluate
 from rfodg_jax.export.kml import KML_NS
-from rfodg_jax.dataset.poses import mount, rotations
-from rfodg_jax.core.errors import ConfigError
 
 FAST = {"sift": {"frames_per_flight": 0}, "plots": {"enabled": False}, "progress": False}
 
@@ -36,8 +36,9 @@ def fast(**kw):
 def evaluated(rendered, tmp_path_factory):
     """The whole command on the session's tiny rendered dataset, strict, into a separate folder."""
     out = tmp_path_factory.mktemp("eval")
-    code = evaluate_main([str(rendered), "--out", str(out), "--strict", "progress=false", "plots.profiles=2",
-                          "plots.sift_figures=1"])
+    code = evaluate_main(
+        [str(rendered), "--out", str(out), "--strict", "progress=false", "plots.profiles=2", "plots.sift_figures=1"]
+    )
     return code, out, json.loads((out / "metrics.json").read_text())
 
 
@@ -89,7 +90,9 @@ def test_the_reference_rebuilt_from_the_manifest_is_the_one_flown(evaluated, ren
     _, _, m = evaluated
     man = {f["flight_id"]: f for f in json.loads((rendered / "manifest.json").read_text())["flights"]}
     for f in m["flights"]:
-        assert f["alignment"]["tracking_rms_m"] == pytest.approx(man[f["flight_id"]]["tracking_rms_m"], rel=2e-3, abs=1e-5)
+        assert f["alignment"]["tracking_rms_m"] == pytest.approx(
+            man[f["flight_id"]]["tracking_rms_m"], rel=2e-3, abs=1e-5
+        )
         assert f["alignment"]["cross_track_rms_m"] <= f["alignment"]["tracking_rms_m"] + 1e-9
 
 
@@ -141,9 +144,11 @@ def test_a_planted_5_m_elevation_bias_gives_an_rmse_of_5_m(rendered, tmp_path, e
     base = {f["flight_id"]: f["elevation"] for f in evaluated[2]["flights"]}
     ds = copy_dataset(rendered, tmp_path / "biased", frames=False)
     for s in Dataset(ds).shard_paths:
+
         def plus5(t):
             i = t.schema.get_field_index("AMSL")
             return t.set_column(i, "AMSL", pc.add(t.column("AMSL"), pa.scalar(5.0, pa.float32())))
+
         rewrite_shard(ds, s, plus5)
     src = json.loads((rendered / "manifest.json").read_text())["region"]["source_dem"]
     with rasterio.open(src) as r:
@@ -200,12 +205,16 @@ def test_missing_manifest_shard_and_wrong_schema_are_clear_errors(rendered, tmp_
     ds = copy_dataset(rendered, tmp_path / "schema", frames=False)
     shard = Dataset(ds).shard_paths[0]
     rewrite_shard(ds, shard, lambda t: t.drop_columns(["AMSL"]))
-    with pytest.raises(DatasetError, match=r"part-00000.parquet breaks the column schema: missing the paper's column\(s\) \['AMSL'\]"):
+    with pytest.raises(
+        DatasetError, match=r"part-00000.parquet breaks the column schema: missing the paper's column\(s\) \['AMSL'\]"
+    ):
         evaluate(ds, fast())
     rewrite_shard(ds, shard, lambda t: t)  # keep the break, reorder another shard's columns instead
     ds2 = copy_dataset(rendered, tmp_path / "order", frames=False)
     s2 = Dataset(ds2).shard_paths[0]
-    rewrite_shard(ds2, s2, lambda t: t.select(["tx", "timestamp"] + [c for c in t.column_names if c not in ("tx", "timestamp")]))
+    rewrite_shard(
+        ds2, s2, lambda t: t.select(["tx", "timestamp"] + [c for c in t.column_names if c not in ("tx", "timestamp")])
+    )
     assert evaluate_main([str(ds2), "sift.frames_per_flight=0", "plots.enabled=false"]) == 2
     assert "column 0 is 'tx' where the paper's order has 'timestamp'" in capsys.readouterr().err
 
@@ -235,7 +244,10 @@ def test_settings_are_checked():
 def test_paper_experiment_composes():
     c = cfg("experiment=paper_taif")
     assert str(c.terrain.dem).endswith("dem/taif1_srtm1_epsg4326.tif")
-    assert list(c.trajectory.distance_m) == [3000.0, 15000.0] and list(c.trajectory.terrain_elevation_m) == [750.0, 1040.0]
+    assert list(c.trajectory.distance_m) == [3000.0, 15000.0] and list(c.trajectory.terrain_elevation_m) == [
+        750.0,
+        1040.0,
+    ]
     assert c.evaluate.after_generate and c.trajectory.duration_s is None
     base = cfg(*TINY)
     assert base.evaluate.after_generate is False and base.trajectory.distance_m is None

@@ -10,9 +10,9 @@ import pyarrow.csv as pacsv
 import pytest
 
 from rfodg_jax.dataset.columns import PAPER_COLUMNS
+from rfodg_jax.dataset.loaders import IMU, FrameDataset, collate, sequence_batches
 from rfodg_jax.dataset.reader import Dataset, DatasetError
 from rfodg_jax.export import cli, csv, kml, rosbag
-from rfodg_jax.dataset.loaders import IMU, FrameDataset, collate, sequence_batches
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +31,13 @@ def test_csv_is_the_papers_21_columns_per_flight(ds, tmp_path):
             got = [v or None for v in t.column(c).to_pylist()]
             assert got == list(rows[c])
         else:
-            np.testing.assert_allclose(t.column(c).to_numpy(zero_copy_only=False).astype(float), rows[c].astype(float),
-                                       rtol=1e-6, atol=1e-9, equal_nan=True)
+            np.testing.assert_allclose(
+                t.column(c).to_numpy(zero_copy_only=False).astype(float),
+                rows[c].astype(float),
+                rtol=1e-6,
+                atol=1e-9,
+                equal_nan=True,
+            )
 
 
 def _read_bag(path):
@@ -64,7 +69,9 @@ def test_rosbag_round_trip_equals_the_rows(ds, tmp_path):
         np.testing.assert_allclose([s * 1e-9 for s, _ in msgs[topic]], stamps, atol=1e-9)
     # Values: the IMU sample of row 37, the GPS fix and pressure of their first samples, the pose of row 100.
     imu = msgs["/imu/data"][37][1]
-    np.testing.assert_allclose([imu.linear_acceleration.x, imu.angular_velocity.z], [a["linear_acc_x"][37], a["angular_vel_z"][37]], rtol=1e-6)
+    np.testing.assert_allclose(
+        [imu.linear_acceleration.x, imu.angular_velocity.z], [a["linear_acc_x"][37], a["angular_vel_z"][37]], rtol=1e-6
+    )
     assert imu.orientation_covariance[0] == -1 and imu.header.frame_id == "imu_link"
     fix = msgs["/gps/fix"][3][1]
     i = int(np.flatnonzero(a["gps_stamp"] == np.unique(a["gps_stamp"])[3])[0])
@@ -72,8 +79,11 @@ def test_rosbag_round_trip_equals_the_rows(ds, tmp_path):
     p = msgs["/baro/pressure"][0][1]
     assert p.fluid_pressure == pytest.approx(a["baro_pressure"][0])
     odom = msgs["/ground_truth/odom"][100][1]
-    np.testing.assert_allclose([odom.pose.pose.position.x, odom.pose.pose.position.z, odom.pose.pose.orientation.w],
-                               [a["tx"][100], a["tz"][100], a["qw"][100]], rtol=1e-6)
+    np.testing.assert_allclose(
+        [odom.pose.pose.position.x, odom.pose.pose.position.z, odom.pose.pose.orientation.w],
+        [a["tx"][100], a["tz"][100], a["qw"][100]],
+        rtol=1e-6,
+    )
     speed = np.linalg.norm([odom.twist.twist.linear.x, odom.twist.twist.linear.y, odom.twist.twist.linear.z])
     assert speed == pytest.approx(np.linalg.norm([a["vel_x"][100], a["vel_y"][100], a["vel_z"][100]]), rel=1e-5)
     tf = msgs["/tf"][100][1].transforms[0]
@@ -82,13 +92,17 @@ def test_rosbag_round_trip_equals_the_rows(ds, tmp_path):
     assert set(static) == {"imu_link", "gps_link", "lidar_link", "camera_link", "camera_optical_frame"}
     # Frames: the image bytes are the PNG's pixels; depth is 16UC1; CameraInfo carries K.
     framed = np.flatnonzero([x is not None for x in a["image_name"]])
-    assert counts["/camera/image_raw"] == counts["/camera/camera_info"] == counts["/camera/depth/image_raw"] == len(framed)
+    assert (
+        counts["/camera/image_raw"] == counts["/camera/camera_info"] == counts["/camera/depth/image_raw"] == len(framed)
+    )
     img = msgs["/camera/image_raw"][1][1]
     assert (img.encoding, img.height, img.width) == ("rgb8", 240, 320)
     np.testing.assert_array_equal(np.asarray(img.data).reshape(240, 320, 3), ds.image(a["image_name"][framed[1]]))
     dep = msgs["/camera/depth/image_raw"][1][1]
     assert dep.encoding == "16UC1"
-    np.testing.assert_array_equal(np.frombuffer(bytes(dep.data), "<u2").reshape(240, 320), ds.image(a["depth_name"][framed[1]]))
+    np.testing.assert_array_equal(
+        np.frombuffer(bytes(dep.data), "<u2").reshape(240, 320), ds.image(a["depth_name"][framed[1]])
+    )
     info = msgs["/camera/camera_info"][0][1]
     assert list(info.k) == ds.manifest["sensors"]["camera"]["camera_info"]["K"] and info.distortion_model == "plumb_bob"
 
@@ -106,7 +120,10 @@ def test_bag_reads_with_the_mcap_reader_and_sqlite3_storage_works(ds, tmp_path):
             seen[channel.topic] = seen.get(channel.topic, 0) + 1
     assert seen == counts
     counts3 = rosbag.write_flight_bag(ds, fid, tmp_path / "s", storage="sqlite3")
-    assert list((tmp_path / "s").glob("*.db3")) and {k: len(v) for k, v in _read_bag(tmp_path / "s").items()} == counts3 == counts
+    assert (
+        list((tmp_path / "s").glob("*.db3"))
+        and {k: len(v) for k, v in _read_bag(tmp_path / "s").items()} == counts3 == counts
+    )
     with pytest.raises(DatasetError, match="unknown rosbag storage"):
         rosbag.write_flight_bag(ds, fid, tmp_path / "x", storage="bag1")
 
@@ -119,7 +136,9 @@ def test_kml_tracks_parse_and_carry_the_coordinates(ds, tmp_path):
     placemarks = root.findall("k:Document/k:Placemark", ns)
     assert [p.find("k:name", ns).text for p in placemarks] == ["true path", "GPS track"]
     a = ds.flight_arrays(ds.flight_ids[0])
-    for pm, (lon, lat, alt) in zip(placemarks, [("gt_longitude", "gt_latitude", "gt_amsl"), ("longitude", "latitude", "gps_altitude")]):
+    for pm, (lon, lat, alt) in zip(
+        placemarks, [("gt_longitude", "gt_latitude", "gt_amsl"), ("longitude", "latitude", "gps_altitude")]
+    ):
         assert pm.find("k:LineString/k:altitudeMode", ns).text == "absolute"
         first = [float(v) for v in pm.find("k:LineString/k:coordinates", ns).text.split()[0].split(",")]
         np.testing.assert_allclose(first[:2], [a[lon][0], a[lat][0]], atol=1e-8)
@@ -156,7 +175,9 @@ def test_sequence_batches_cut_whole_flights(ds):
     x, fids, starts = batches[0]
     assert x.shape == (4, 100, 6) and x.dtype == np.float32
     a = ds.flight_arrays(int(fids[2]))
-    np.testing.assert_array_equal(x[2], np.stack([a[c][starts[2]:starts[2] + 100] for c in IMU], -1).astype(np.float32))
+    np.testing.assert_array_equal(
+        x[2], np.stack([a[c][starts[2] : starts[2] + 100] for c in IMU], -1).astype(np.float32)
+    )
     n_windows = sum(len(range(0, 601 - 100 + 1, 100)) for _ in ds.flight_ids)
     assert len(batches) == n_windows // 4
 

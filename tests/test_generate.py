@@ -12,10 +12,11 @@ import pytest
 import rasterio
 from conftest import REPO, TINY, cfg, hills, write_tif
 
-from rfodg_jax.dataset.columns import PAPER_COLUMNS
 from rfodg_jax.core.errors import ConfigError, OutputError, PlacementError, TerrainError
-from rfodg_jax.terrain.world_frame import WorldFrame
+from rfodg_jax.dataset.columns import PAPER_COLUMNS
 from rfodg_jax.job.generate import generate
+from rfodg_jax.terrain.world_frame import WorldFrame
+
 
 def shard_hashes(out):
     return {r["path"]: r["sha256"] for r in json.loads((out / "manifest.json").read_text())["shards"]}
@@ -30,12 +31,32 @@ def dataset(tmp_path_factory, default_region):
 
 def test_layout_manifest_and_shards_agree(dataset):
     m = json.loads((dataset / "manifest.json").read_text())
-    for key in ["format_version", "engine", "config", "seed", "world_frame", "region", "sensors", "tf", "flights", "shards"]:
+    for key in [
+        "format_version",
+        "engine",
+        "config",
+        "seed",
+        "world_frame",
+        "region",
+        "sensors",
+        "tf",
+        "flights",
+        "shards",
+    ]:
         assert key in m
     assert m["complete"] is True and m["engine"]["name"] == "rfodg-jax" and m["engine"]["git_revision"]
     assert m["config"]["trajectory"]["num_flights"] == 6  # the resolved Hydra config
     assert {"proj", "origin_lat", "origin_lon"} <= set(m["world_frame"]) and "+proj=tmerc" in m["world_frame"]["proj"]
-    for key in ["dem", "ortho", "overview", "bounds_world", "bounds_wgs84", "source_dem", "source_ortho", "nodata_filled"]:
+    for key in [
+        "dem",
+        "ortho",
+        "overview",
+        "bounds_world",
+        "bounds_wgs84",
+        "source_dem",
+        "source_ortho",
+        "nodata_filled",
+    ]:
         assert key in m["region"]
     assert m["region"]["nodata_filled"] > 0  # the default DEM has SRTM-like voids
     assert [s["path"] for s in m["shards"]] == ["shards/part-00000.parquet", "shards/part-00001.parquet"]
@@ -59,8 +80,23 @@ def test_shard_schema_order_and_sorting(dataset):
     paper_present = [c for c in PAPER_COLUMNS if c in names]
     assert names[: len(paper_present)] == paper_present  # the paper's columns first, in its order
     assert paper_present == PAPER_COLUMNS  # all 21 of the paper's columns
-    for c in ["flight_id", "qw", "qx", "qy", "qz", "gt_latitude", "gt_longitude", "gt_amsl", "terrain_elevation", "crashed",
-              "gps_altitude", "baro_pressure", "gps_stamp", "baro_stamp", "lidar_stamp"]:
+    for c in [
+        "flight_id",
+        "qw",
+        "qx",
+        "qy",
+        "qz",
+        "gt_latitude",
+        "gt_longitude",
+        "gt_amsl",
+        "terrain_elevation",
+        "crashed",
+        "gps_altitude",
+        "baro_pressure",
+        "gps_stamp",
+        "baro_stamp",
+        "lidar_stamp",
+    ]:
         assert c in names
     for c in ["latitude", "longitude", "gps_stamp", "baro_stamp", "lidar_stamp", "imu_stamp"]:
         assert str(t.schema.field(c).type) == "double"
@@ -82,10 +118,12 @@ def test_rows_follow_the_recorded_reference_and_geodesy(dataset):
     frame = WorldFrame(m["world_frame"]["origin_lat"], m["world_frame"]["origin_lon"])
     for f in m["flights"][:4]:
         sel = t["flight_id"] == f["flight_id"]
-        col = lambda *names: np.stack([t[n][sel] for n in names], axis=1)  # noqa: E731
+        col = lambda *names: np.stack([t[n][sel] for n in names], axis=1)
         k = 2.0 if f["type"] == "lemniscate" else 1.0
         wt = f["omega"] * t["timestamp"][sel][:, None]
-        ref = np.array(f["center"]) + f["radius"] * (np.cos(wt) * np.array(f["v1"]) + np.sin(k * wt) * np.array(f["v2"]))
+        ref = np.array(f["center"]) + f["radius"] * (
+            np.cos(wt) * np.array(f["v1"]) + np.sin(k * wt) * np.array(f["v2"])
+        )
         err = np.linalg.norm(col("tx", "ty", "tz") - ref, axis=1)
         assert err.max() < 0.5
         lon, lat = frame.to_wgs84(t["tx"][sel], t["ty"][sel])
@@ -158,20 +196,26 @@ def _assert_nothing_written(out):
     assert not out.exists(), f"{out} was created by a failed run"
 
 
-@pytest.mark.parametrize("override,error,text", [
-    ("trajectory.radius_m=[0,100]", ConfigError, "trajectory.radius_m must be > 0"),
-    ("trajectory.radius_m=[-10,100]", ConfigError, "trajectory.radius_m must be > 0"),
-    ("trajectory.radius_m=[nan,100]", ConfigError, "finite"),
-    ("trajectory.speed_mps=[0,0]", ConfigError, "trajectory.speed_mps must be > 0"),
-    ("trajectory.speed_mps=[nan,5]", ConfigError, "finite"),
-    ("trajectory.num_flights=0", ConfigError, "trajectory.num_flights must be a positive integer"),
-    ("trajectory.radius_m=[3000,4000]", PlacementError, "could not place"),
-    ("physics.rate_hz=250", ConfigError, "integer multiple"),
-    ("render.march_steps=2", ConfigError, "render.march_steps must be in"),
-    ("render.depth_scale_m=0", ConfigError, "render.depth_scale_m must be in"),
-    ("render.appearance.haze.enabled=true render.appearance.haze.visibility_km=[5,1]", ConfigError,
-     "render.appearance.haze.visibility_km must satisfy"),
-])
+@pytest.mark.parametrize(
+    "override,error,text",
+    [
+        ("trajectory.radius_m=[0,100]", ConfigError, "trajectory.radius_m must be > 0"),
+        ("trajectory.radius_m=[-10,100]", ConfigError, "trajectory.radius_m must be > 0"),
+        ("trajectory.radius_m=[nan,100]", ConfigError, "finite"),
+        ("trajectory.speed_mps=[0,0]", ConfigError, "trajectory.speed_mps must be > 0"),
+        ("trajectory.speed_mps=[nan,5]", ConfigError, "finite"),
+        ("trajectory.num_flights=0", ConfigError, "trajectory.num_flights must be a positive integer"),
+        ("trajectory.radius_m=[3000,4000]", PlacementError, "could not place"),
+        ("physics.rate_hz=250", ConfigError, "integer multiple"),
+        ("render.march_steps=2", ConfigError, "render.march_steps must be in"),
+        ("render.depth_scale_m=0", ConfigError, "render.depth_scale_m must be in"),
+        (
+            "render.appearance.haze.enabled=true render.appearance.haze.visibility_km=[5,1]",
+            ConfigError,
+            "render.appearance.haze.visibility_km must satisfy",
+        ),
+    ],
+)
 def test_bad_config_is_a_clear_error_with_no_output(tmp_path, override, error, text, default_region):
     out = tmp_path / "never"
     with pytest.raises(error, match=text.replace("[", r"\[")):
@@ -210,17 +254,32 @@ def test_unwritable_output_folder(tmp_path, default_region):
 
 def _cli(*args, cwd):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.run([sys.executable, str(REPO / "scripts" / "generate.py"), *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "generate.py"), *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_cli_end_to_end_on_the_real_taif_dem(tmp_path, taif_dem):
     """The real command, through Hydra, on the real SRTM DEM (shaded relief, no orthophoto): the
     paper's experiment, shortened, which generates and then evaluates."""
     out = tmp_path / "taif"
-    r = _cli("experiment=paper_taif", f"terrain.dem={taif_dem}", "trajectory.num_flights=3",
-             "trajectory.distance_m=[60,90]", "output.flights_per_shard=2", f"output.dir={out}",
-             "evaluate.sift.frames_per_flight=1", "evaluate.plots.profiles=1", "evaluate.progress=false", cwd=tmp_path)
+    r = _cli(
+        "experiment=paper_taif",
+        f"terrain.dem={taif_dem}",
+        "trajectory.num_flights=3",
+        "trajectory.distance_m=[60,90]",
+        "output.flights_per_shard=2",
+        f"output.dir={out}",
+        "evaluate.sift.frames_per_flight=1",
+        "evaluate.plots.profiles=1",
+        "evaluate.progress=false",
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"dataset written to {out}" in r.stdout and f"evaluation written to {out / 'eval'}" in r.stdout
     m = json.loads((out / "manifest.json").read_text())
@@ -232,7 +291,7 @@ def test_cli_end_to_end_on_the_real_taif_dem(tmp_path, taif_dem):
     ev = json.loads((out / "eval" / "metrics.json").read_text())
     assert ev["aggregate"]["flights"] == 3 and ev["checks_failed"] == []
     for f in ev["flights"]:  # flown in the valleys, as the experiment asks
-        assert 740 <= f["elevation"]["elevation_min_m"] and f["elevation"]["elevation_max_m"] <= 1050
+        assert f["elevation"]["elevation_min_m"] >= 740 and f["elevation"]["elevation_max_m"] <= 1050
         assert 0.05 <= f["alignment"]["horizontal_length_km"] <= 0.1
     assert (out / "eval" / "report.md").is_file()
 

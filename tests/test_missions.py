@@ -10,14 +10,13 @@ import pytest
 from conftest import MISSIONS, SHARED_DATA, TINY, cfg, hills, write_tif
 from rasterio.transform import from_origin
 
-from rfodg_jax.terrain import region as terrain
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.flights.missions import path as mpath
 from rfodg_jax.flights.missions.plan import MissionConfig, plan_flights
 from rfodg_jax.flights.missions.read import AMSL, RELATIVE, TERRAIN, MissionError, read_mission
 from rfodg_jax.job.generate import generate
-
+from rfodg_jax.terrain import region as terrain
 
 MISSION_TINY = [o for o in TINY if not o.startswith("trajectory.num_flights")]
 
@@ -34,13 +33,18 @@ def plan(name):
     return p
 
 
-@pytest.mark.parametrize("name, n_waypoints, warning", [
-    ("mavsdk_qgroundcontrol_sample.plan", 6, "MAV_CMD 2000 (IMAGE_START_CAPTURE) is not flown"),
-    ("mavsdk_qgroundcontrol_sample_with_survey.plan", 8, "MAV_CMD 530 (SET_CAMERA_MODE) is not flown"),
-    ("px4_vtol_mission.plan", 10, "VTOL takeoff (MAV_CMD 84) flown as a multirotor one"),
-])
+@pytest.mark.parametrize(
+    "name, n_waypoints, warning",
+    [
+        ("mavsdk_qgroundcontrol_sample.plan", 6, "MAV_CMD 2000 (IMAGE_START_CAPTURE) is not flown"),
+        ("mavsdk_qgroundcontrol_sample_with_survey.plan", 8, "MAV_CMD 530 (SET_CAMERA_MODE) is not flown"),
+        ("px4_vtol_mission.plan", 10, "VTOL takeoff (MAV_CMD 84) flown as a multirotor one"),
+    ],
+)
 def test_flyable_plans_fly_relocated_and_are_refused_in_place(region, name, n_waypoints, warning):
-    with pytest.raises(MissionError, match=r"leaves the loaded DEM .* mission spans lon .* the DEM covers lon .*mission.relocate=true"):
+    with pytest.raises(
+        MissionError, match=r"leaves the loaded DEM .* mission spans lon .* the DEM covers lon .*mission.relocate=true"
+    ):
         plan_flights(MissionConfig(file=str(plan(name))), region, 0, [0])
     trajs, info, dur, recs, block = plan_flights(MissionConfig(file=str(plan(name)), relocate=True), region, 0, [0, 1])
     assert any(warning in w for w in block["warnings"])
@@ -51,11 +55,20 @@ def test_flyable_plans_fly_relocated_and_are_refused_in_place(region, name, n_wa
     assert block["home_world_m"] == [pytest.approx((x0 + x1) / 2), pytest.approx((y0 + y1) / 2)]
 
 
-@pytest.mark.parametrize("name, error", [
-    ("mavsdk_qgroundcontrol_sample_with_structured_scan.plan", "complex item 'StructureScan' carries no generated Items"),
-    ("mavsdk_qgroundcontrol_sample_with_survey_missing_items.plan", "complex item 'survey' carries no generated Items"),
-    ("mavsdk_qgroundcontrol_sample_with_digicam_control.plan", "0 flyable waypoint"),
-])
+@pytest.mark.parametrize(
+    "name, error",
+    [
+        (
+            "mavsdk_qgroundcontrol_sample_with_structured_scan.plan",
+            "complex item 'StructureScan' carries no generated Items",
+        ),
+        (
+            "mavsdk_qgroundcontrol_sample_with_survey_missing_items.plan",
+            "complex item 'survey' carries no generated Items",
+        ),
+        ("mavsdk_qgroundcontrol_sample_with_digicam_control.plan", "0 flyable waypoint"),
+    ],
+)
 def test_unflyable_plans_fail_with_the_documented_error(region, name, error):
     with pytest.raises(MissionError, match=error):
         plan_flights(MissionConfig(file=str(plan(name)), relocate=True), region, 0, [0])
@@ -78,13 +91,15 @@ def test_altitude_references_resolve_against_the_dem(tmp_path):
     trajs, info, dur, recs, block = plan_flights(MissionConfig(file=str(p), margin_m=0.0), region, 0, [0])
     P = np.asarray(recs[0]["waypoints_world"])
     hf = region.heightfield()
-    h = lambda x, y: float(height_at(hf, np.float32(x), np.float32(y)))  # noqa: E731
+    h = lambda x, y: float(height_at(hf, np.float32(x), np.float32(y)))
     x_home, y_home = region.frame.from_wgs84(m.home_lon_deg, m.home_lat_deg)
     home_ground = h(float(x_home), float(y_home))
     expect = []
     for w, (x, y, _) in zip(m.waypoints[:-1], P):
-        expect.append(home_ground + w.alt_m if w.alt_ref == RELATIVE else w.alt_m if w.alt_ref == AMSL else h(x, y) + w.alt_m)
-    np.testing.assert_allclose(P[:len(expect), 2], expect, atol=1e-3)
+        expect.append(
+            home_ground + w.alt_m if w.alt_ref == RELATIVE else w.alt_m if w.alt_ref == AMSL else h(x, y) + w.alt_m
+        )
+    np.testing.assert_allclose(P[: len(expect), 2], expect, atol=1e-3)
     # The land: at the current height over the landing point, then land_agl_m above its ground.
     assert P[-1][2] == pytest.approx(h(P[-1][0], P[-1][1]) + 3.0, abs=1e-3) and P[-2][2] == pytest.approx(P[-3][2])
     # Speeds: the plan's hoverSpeed (5 m/s) until its change-speed item sets 10 m/s.
@@ -130,7 +145,7 @@ def test_kml_and_csv_waypoint_lists(tmp_path):
     with pytest.raises(MissionError, match="needs lat, lon and alt columns"):
         read_mission(bad)
     (tmp_path / "m.txt").write_text("1,2,3\n")
-    with pytest.raises(MissionError, match="unknown mission format '.txt'"):
+    with pytest.raises(MissionError, match=r"unknown mission format '\.txt'"):
         read_mission(tmp_path / "m.txt")
 
 
@@ -144,8 +159,18 @@ def test_a_csv_mission_flies_through_the_job(tmp_path, region):
     p = tmp_path / "square.csv"
     p.write_text("lat,lon,alt,alt_ref\n" + "".join(f"{a:.9f},{b:.9f},60,terrain\n" for a, b in zip(lat, lon)))
     out = tmp_path / "ds"
-    generate(cfg(*MISSION_TINY, "trajectory=mission", f"mission.file={p}", "mission.num_flights=2", "mission.offset_m=50",
-                 "mission.speed_mps=6", "trajectory.duration_s=20", f"output.dir={out}"))
+    generate(
+        cfg(
+            *MISSION_TINY,
+            "trajectory=mission",
+            f"mission.file={p}",
+            "mission.num_flights=2",
+            "mission.offset_m=50",
+            "mission.speed_mps=6",
+            "trajectory.duration_s=20",
+            f"output.dir={out}",
+        )
+    )
     m = json.loads((out / "manifest.json").read_text())
     assert m["complete"] and m["mission"]["file"] == str(p) and len(m["flights"]) == 2
     f0, f1 = m["flights"]
@@ -172,11 +197,14 @@ def test_a_csv_mission_flies_through_the_job(tmp_path, region):
         assert al["cross_track_max_m"] <= al["tracking_max_m"] + 1e-9
 
 
-@pytest.mark.parametrize("override, text", [
-    ([], "trajectory=mission needs mission.file"),
-    (["mission.file=/no/such.plan"], "mission file not found: /no/such.plan"),
-    (["mission.file=x.plan", "mission.speed_scale=[0,1]"], "mission.speed_scale must be > 0"),
-])
+@pytest.mark.parametrize(
+    "override, text",
+    [
+        ([], "trajectory=mission needs mission.file"),
+        (["mission.file=/no/such.plan"], "mission file not found: /no/such.plan"),
+        (["mission.file=x.plan", "mission.speed_scale=[0,1]"], "mission.speed_scale must be > 0"),
+    ],
+)
 def test_bad_mission_config_is_a_clear_error_with_no_output(tmp_path, override, text, default_region):
     out = tmp_path / "never"
     with pytest.raises((ConfigError, MissionError), match=text.replace("[", r"\[")):
@@ -186,7 +214,9 @@ def test_bad_mission_config_is_a_clear_error_with_no_output(tmp_path, override, 
 
 def test_several_missions_in_one_batch(region):
     a, b = plan("mavsdk_qgroundcontrol_sample.plan"), plan("px4_vtol_mission.plan")
-    trajs, info, dur, recs, block = plan_flights(MissionConfig(file=(str(a), str(b)), relocate=True), region, 0, [0, 1, 2, 3])
+    trajs, info, dur, recs, block = plan_flights(
+        MissionConfig(file=(str(a), str(b)), relocate=True), region, 0, [0, 1, 2, 3]
+    )
     assert [r["mission_file"] for r in recs] == [str(a), str(b), str(a), str(b)]
     assert trajs.breaks_s.shape[0] == 4 and block["file"] == [str(a), str(b)]
     assert dur[0] == pytest.approx(dur[2], rel=0.5) and dur[1] != dur[0]

@@ -8,11 +8,12 @@ from omegaconf import OmegaConf
 
 from rfodg_jax.core.errors import ConfigError, PlacementError
 from rfodg_jax.core.heightfield import height_at
-from rfodg_jax.flights.placement import PlacementConfig, place_flights
 from rfodg_jax.flights.parametric import position
+from rfodg_jax.flights.placement import PlacementConfig, place_flights
 
-CFG = PlacementConfig(radius_m=(40.0, 120.0), speed_mps=(3.0, 7.0), clearance_m=(30.0, 50.0), margin_m=60.0,
-                      max_attempts=64)
+CFG = PlacementConfig(
+    radius_m=(40.0, 120.0), speed_mps=(3.0, 7.0), clearance_m=(30.0, 50.0), margin_m=60.0, max_attempts=64
+)
 
 
 def test_placed_flights_keep_clearance_and_stay_inside(sim):
@@ -53,16 +54,19 @@ def test_region_too_small_for_radius_is_a_clear_error(sim):
     assert "could not place 4 of 4 flights" in msg and "inside the region" in msg and "radius_m [2000.0, 3000.0]" in msg
 
 
-@pytest.mark.parametrize("key,value,expect", [
-    ("radius_m", [0.0, 100.0], "must be > 0"),
-    ("radius_m", [-5.0, 10.0], "must be > 0"),
-    ("radius_m", [float("nan"), 10.0], "finite"),
-    ("speed_mps", [0.0, 0.0], "must be > 0"),
-    ("speed_mps", [5.0, float("nan")], "finite"),
-    ("speed_mps", [8.0, 4.0], "above high"),
-    ("tilt_deg", [0.0, 95.0], "below 90"),
-    ("types", ["circle", "spiral"], "unknown type"),
-])
+@pytest.mark.parametrize(
+    "key,value,expect",
+    [
+        ("radius_m", [0.0, 100.0], "must be > 0"),
+        ("radius_m", [-5.0, 10.0], "must be > 0"),
+        ("radius_m", [float("nan"), 10.0], "finite"),
+        ("speed_mps", [0.0, 0.0], "must be > 0"),
+        ("speed_mps", [5.0, float("nan")], "finite"),
+        ("speed_mps", [8.0, 4.0], "above high"),
+        ("tilt_deg", [0.0, 95.0], "below 90"),
+        ("types", ["circle", "spiral"], "unknown type"),
+    ],
+)
 def test_bad_trajectory_values_are_refused(key, value, expect):
     t = OmegaConf.create({key: value})
     with pytest.raises(ConfigError) as e:
@@ -91,9 +95,9 @@ def test_distance_sets_each_flights_duration_to_cover_it():
     (arc length integrated densely), for circles and lemniscates alike."""
     from conftest import cfg
 
+    from rfodg_jax.flights.parametric import Parametric, basis_from_normal
     from rfodg_jax.job.plan import flight_distances_m, flight_durations
     from rfodg_jax.job.settings import Settings
-    from rfodg_jax.flights.parametric import Parametric, basis_from_normal
 
     s = Settings.from_cfg(cfg("trajectory.duration_s=null", "trajectory.distance_m=[3000,15000]"))
     ids = np.arange(4)
@@ -101,15 +105,22 @@ def test_distance_sets_each_flights_duration_to_cover_it():
     assert np.all((d >= 3000) & (d <= 15000)) and len(set(d)) == 4
     np.testing.assert_array_equal(d, flight_distances_m(s, ids))  # from (seed, flight_id) only
     n, v1, v2 = (np.asarray(v) for v in basis_from_normal(jnp.array([0.1, 0.0, 1.0]) / np.hypot(0.1, 1.0), 0.3))
-    trajs = Parametric(kind=np.array([0, 1, 0, 1], np.int32), center_m=np.zeros((4, 3), np.float32),
-                       normal=np.tile(n, (4, 1)), v1=np.tile(v1, (4, 1)), v2=np.tile(v2, (4, 1)),
-                       radius_m=np.array([150.0, 200.0, 400.0, 120.0], np.float32),
-                       omega_radps=np.array([0.05, 0.03, 0.02, 0.06], np.float32))
+    trajs = Parametric(
+        kind=np.array([0, 1, 0, 1], np.int32),
+        center_m=np.zeros((4, 3), np.float32),
+        normal=np.tile(n, (4, 1)),
+        v1=np.tile(v1, (4, 1)),
+        v2=np.tile(v2, (4, 1)),
+        radius_m=np.array([150.0, 200.0, 400.0, 120.0], np.float32),
+        omega_radps=np.array([0.05, 0.03, 0.02, 0.06], np.float32),
+    )
     T = flight_durations(s, trajs, d)
     for i in range(4):
         tr = jax.tree_util.tree_map(lambda a: jnp.asarray(a[i]), trajs)
         t = np.linspace(0.0, T[i], 20001)  # float32 time: denser sampling measures rounding jitter
         p = np.asarray(jax.vmap(lambda x: position(tr, x))(jnp.asarray(t)), np.float64)
         assert np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)) == pytest.approx(d[i], rel=2e-3)
-    with pytest.raises(ConfigError, match="exactly one of trajectory.duration_s, trajectory.loops and trajectory.distance_m"):
+    with pytest.raises(
+        ConfigError, match=r"exactly one of trajectory\.duration_s, trajectory\.loops and trajectory\.distance_m"
+    ):
         Settings.from_cfg(cfg("trajectory.distance_m=[3000,15000]"))

@@ -11,13 +11,13 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import FRAMES, TINY, cfg, sensor_suite
 
-from rfodg_jax.terrain import region as terrain
 from rfodg_jax.core.heightfield import height_at, make_heightfield
+from rfodg_jax.core.math3d import rpy_to_quat_wxyz
 from rfodg_jax.job.generate import generate
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render import raymarch as rm
 from rfodg_jax.render.texture import make_texture
-from rfodg_jax.core.math3d import rpy_to_quat_wxyz
+from rfodg_jax.terrain import region as terrain
 
 CFG = rm.RenderConfig()
 
@@ -69,7 +69,7 @@ def marker_texture(res, n_px, centres_px, size_px=5):
     rgb = np.full((n_px, n_px, 3), 128, np.uint8)
     h = size_px // 2
     for c, r in centres_px:
-        rgb[r - h:r + h + 1, c - h:c + h + 1] = (255, 0, 0)
+        rgb[r - h : r + h + 1, c - h : c + h + 1] = (255, 0, 0)
     return rgb
 
 
@@ -78,14 +78,16 @@ def red_centroids(img, guesses, radius=12):
     out = []
     for u, v in guesses:
         u0, v0 = int(round(u)), int(round(v))
-        sl = np.s_[max(v0 - radius, 0):v0 + radius + 1, max(u0 - radius, 0):u0 + radius + 1]
+        sl = np.s_[max(v0 - radius, 0) : v0 + radius + 1, max(u0 - radius, 0) : u0 + radius + 1]
         vv, uu = np.mgrid[sl]
         ww = w[sl]
         out.append((float((ww * uu).sum() / ww.sum()), float((ww * vv).sum() / ww.sum())))
     return np.array(out)
 
 
-@pytest.mark.parametrize("terrain_kind, distortion", [("flat", None), ("hills", None), ("hills", [-0.12, 0.03, 0.001, -0.002, 0.0])])
+@pytest.mark.parametrize(
+    "terrain_kind, distortion", [("flat", None), ("hills", None), ("hills", [-0.12, 0.03, 0.001, -0.002, 0.0])]
+)
 def test_painted_points_appear_at_their_projected_pixels(terrain_kind, distortion):
     """Markers painted into the orthophoto, projected by OpenCV with the pose and the camera model
     the manifest records, sit where the renderer draws them (≤ 0.5 px)."""
@@ -104,19 +106,28 @@ def test_painted_points_appear_at_their_projected_pixels(terrain_kind, distortio
     # a fine march), snapped to texture pixel centres; their projection is the prediction.
     targets = np.array([[40, 30], [280, 30], [40, 210], [280, 210], [160, 120], [100, 170]], float)
     K = np.array(cam_cfg.camera_info()["K"]).reshape(3, 3)
-    norm = cv2.undistortPoints(targets[:, None, :], K, np.asarray(cam_cfg.distortion),
-                               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))[:, 0, :]
+    norm = cv2.undistortPoints(
+        targets[:, None, :],
+        K,
+        np.asarray(cam_cfg.distortion),
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12),
+    )[:, 0, :]
     dirs = np.c_[norm, np.ones(len(norm))] @ T_wo[:3, :3].T
     from rfodg_jax.core.heightfield import ray_cast
 
-    t, ok = jax.vmap(lambda d: ray_cast(hf0, T_wo[:3, 3], d, 0.0, 500.0, n_steps=4000, n_refine=30))(jnp.asarray(dirs, jnp.float32))
+    t, ok = jax.vmap(lambda d: ray_cast(hf0, T_wo[:3, 3], d, 0.0, 500.0, n_steps=4000, n_refine=30))(
+        jnp.asarray(dirs, jnp.float32)
+    )
     assert bool(np.all(ok))
     ground = T_wo[:3, 3] + np.asarray(t)[:, None] * dirs
     cols = np.round((ground[:, 0] + 500.0) / tex_res - 0.5).astype(int)
     rows = np.round((500.0 - ground[:, 1]) / tex_res - 0.5).astype(int)
     tex = marker_texture(tex_res, n_tex, zip(cols, rows))
     centres = np.c_[-500.0 + (cols + 0.5) * tex_res, 500.0 - (rows + 0.5) * tex_res]
-    centres = np.c_[centres, np.asarray(height_at(hf0, jnp.asarray(centres[:, 0], jnp.float32), jnp.asarray(centres[:, 1], jnp.float32)))]
+    centres = np.c_[
+        centres,
+        np.asarray(height_at(hf0, jnp.asarray(centres[:, 0], jnp.float32), jnp.asarray(centres[:, 1], jnp.float32))),
+    ]
     predicted = project(centres, T_wo, cam_cfg)
     scene = scene_of(z.astype(np.float32), dx, tex, tex_res)
     img = np.asarray(render(CFG, scene, cam, p, q)["rgb"][0])
@@ -135,7 +146,9 @@ def test_flat_ground_depth_and_footprint():
     scene = scene_of(z, dx, np.full((1000, 1000, 3), 90, np.uint8), 1.0)
     p, q = np.array([3.0, 4.0, h + 60.0]), np.array([1.0, 0, 0, 0])
     cfg = rm.RenderConfig(depth=True)
-    depth = np.asarray(rm.render_depth_m(cfg, scene, cam, jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[0])
+    depth = np.asarray(
+        rm.render_depth_m(cfg, scene, cam, jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[0]
+    )
     cam_z = p[2] - 0.05  # the mount is 5 cm below base_link
     np.testing.assert_allclose(depth, cam_z - h, atol=2e-3)
     counts = np.asarray(render(cfg, scene, cam, p, q)["depth"][0])
@@ -158,8 +171,16 @@ def test_flat_ground_depth_and_footprint():
 def test_another_resolution_and_principal_point():
     """A 64 × 48 camera with an off-centre principal point: the image has that shape and the ray
     through (cx, cy) is the optical axis."""
-    cam_cfg = sensor_suite(**{"camera.width": 64, "camera.height": 48, "camera.fx": 50.0, "camera.fy": 55.0,
-                              "camera.cx": 30.0, "camera.cy": 20.0}).camera
+    cam_cfg = sensor_suite(
+        **{
+            "camera.width": 64,
+            "camera.height": 48,
+            "camera.fx": 50.0,
+            "camera.fy": 55.0,
+            "camera.cx": 30.0,
+            "camera.cy": 20.0,
+        }
+    ).camera
     cam = rm.camera_for(cam_cfg)
     z = np.full((21, 21), 500.0, np.float32)
     scene = scene_of(z, 50.0, np.full((500, 500, 3), 60, np.uint8), 2.0)
@@ -173,7 +194,7 @@ def test_a_ridge_hides_the_valley_behind_it():
     dx = 5.0
     yy, xx = np.mgrid[0:201, 0:201] * dx - 500.0
     valley = np.full(xx.shape, 700.0)
-    ridge = valley + 90.0 * np.exp(-((xx - 100.0) ** 2) / (2 * 8.0 ** 2))
+    ridge = valley + 90.0 * np.exp(-((xx - 100.0) ** 2) / (2 * 8.0**2))
     tex = np.zeros((1000, 1000, 3), np.uint8)
     cols_x = -500.0 + (np.arange(1000) + 0.5)
     tex[:, np.abs(cols_x - 100.0) < 25.0] = (255, 0, 0)  # the ridge is red
@@ -187,17 +208,34 @@ def test_a_ridge_hides_the_valley_behind_it():
     centre = np.s_[110:130, 150:170]
     assert np.all(without[centre][..., 2] > 200)  # the flat valley floor is seen along the axis
     assert np.all(with_ridge[centre][..., 0] > 200) and np.all(with_ridge[centre][..., 2] < 50)  # the ridge blocks it
-    d_ridge = np.asarray(rm.render_depth_m(CFG, scene_of(ridge.astype(np.float32), dx, tex, 1.0), cam,
-                                           jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[0])
+    d_ridge = np.asarray(
+        rm.render_depth_m(
+            CFG,
+            scene_of(ridge.astype(np.float32), dx, tex, 1.0),
+            cam,
+            jnp.asarray(p[None], jnp.float32),
+            jnp.asarray(q[None], jnp.float32),
+        )[0]
+    )
     fine = rm.RenderConfig(march_steps=4000, refine_steps=30)
-    d_fine = np.asarray(rm.render_depth_m(fine, scene_of(ridge.astype(np.float32), dx, tex, 1.0), cam,
-                                          jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[0])
+    d_fine = np.asarray(
+        rm.render_depth_m(
+            fine,
+            scene_of(ridge.astype(np.float32), dx, tex, 1.0),
+            cam,
+            jnp.asarray(p[None], jnp.float32),
+            jnp.asarray(q[None], jnp.float32),
+        )[0]
+    )
     assert np.array_equal(np.isnan(d_ridge), np.isnan(d_fine))
     # Level, the camera sees sky above the horizon: sky colour, depth NaN (0 in a depth PNG).
     level = rm.camera_for(sensor_suite(**{"camera.mount.rpy_rad": [0.0, 0.0, 0.0]}).camera)
     flat_scene = scene_of(valley.astype(np.float32), dx, tex, 1.0)
-    d_level = np.asarray(rm.render_depth_m(CFG, flat_scene, level, jnp.asarray(p[None], jnp.float32),
-                                           jnp.asarray(q[None], jnp.float32))[0])
+    d_level = np.asarray(
+        rm.render_depth_m(CFG, flat_scene, level, jnp.asarray(p[None], jnp.float32), jnp.asarray(q[None], jnp.float32))[
+            0
+        ]
+    )
     assert np.isnan(d_level[:100]).all() and not np.isnan(d_level[200:]).any()
     sky = np.asarray(render(CFG, flat_scene, level, p, q)["rgb"][0])[10, 10]
     np.testing.assert_array_equal(sky, np.round(np.asarray(CFG.sky_rgb) * 255).astype(np.uint8))
@@ -229,11 +267,16 @@ def test_frames_register_to_the_orthophoto_with_sift(default_scene):
     depth = np.asarray(rm.render_depth_m(CFG, scene, cam, jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32)))
     sift = cv2.SIFT_create()
     for f in range(n):
-        o, R = (np.asarray(a, np.float64) for a in rm.camera_pose_w(cam, jnp.asarray(p[f], jnp.float32), jnp.asarray(q[f], jnp.float32)))
+        o, R = (
+            np.asarray(a, np.float64)
+            for a in rm.camera_pose_w(cam, jnp.asarray(p[f], jnp.float32), jnp.asarray(q[f], jnp.float32))
+        )
         truth = o + depth[f, 120, 160] * (R @ np.asarray(cam.rays_opt[120, 160], np.float64))
         half = 140.0
         c0, r0 = int((truth[0] - half - g.x_left_m) / g.res_m), int((g.y_top_m - truth[1] - half) / g.res_m)
-        crop = np.ascontiguousarray(region.ortho_rgb[r0:r0 + int(2 * half / g.res_m), c0:c0 + int(2 * half / g.res_m)])
+        crop = np.ascontiguousarray(
+            region.ortho_rgb[r0 : r0 + int(2 * half / g.res_m), c0 : c0 + int(2 * half / g.res_m)]
+        )
         # Bring the map crop to the frame's nominal ground sampling (known from the altitude), as
         # image-to-map registration does; SIFT then matches like with like.
         s = g.res_m / (100.0 / 277.19)
@@ -249,7 +292,9 @@ def test_frames_register_to_the_orthophoto_with_sift(default_scene):
         col, row = c[0] / c[2], c[1] / c[2]
         est = np.array([g.x_left_m + (c0 + col + 0.5) * g.res_m, g.y_top_m - (r0 + row + 0.5) * g.res_m])
         assert mask.mean() >= 0.9, f"frame {f}: inlier ratio {mask.mean():.2f}"
-        assert np.linalg.norm(est - truth[:2]) < 1.0, f"frame {f}: geolocation error {np.linalg.norm(est - truth[:2]):.2f} m"
+        assert np.linalg.norm(est - truth[:2]) < 1.0, (
+            f"frame {f}: geolocation error {np.linalg.norm(est - truth[:2]):.2f} m"
+        )
 
 
 def test_appearance_variations_change_frames_reproducibly(default_scene):
@@ -259,11 +304,13 @@ def test_appearance_variations_change_frames_reproducibly(default_scene):
     p = np.array([[300.0, 100.0, float(height_at(hf, 300.0, 100.0)) + 90.0]] * 2)
     q = np.array([[1.0, 0, 0, 0]] * 2)
     base = np.asarray(render(CFG, scene, cam, p, q)["rgb"])
-    on = {"sun": {"enabled": True, "azimuth_deg": [120, 120], "elevation_deg": [30, 30], "ambient": 0.35},
-          "season": {"enabled": True, "hue_shift_deg": [10, 10], "saturation": [0.7, 0.7]},
-          "haze": {"enabled": True, "visibility_km": [1.0, 1.0], "rgb": [0.78, 0.80, 0.84]},
-          "exposure": {"enabled": True, "ev": [0.3, 0.3], "gamma": [1.1, 1.1]},
-          "noise": {"enabled": True, "sigma": [0.02, 0.02]}}
+    on = {
+        "sun": {"enabled": True, "azimuth_deg": [120, 120], "elevation_deg": [30, 30], "ambient": 0.35},
+        "season": {"enabled": True, "hue_shift_deg": [10, 10], "saturation": [0.7, 0.7]},
+        "haze": {"enabled": True, "visibility_km": [1.0, 1.0], "rgb": [0.78, 0.80, 0.84]},
+        "exposure": {"enabled": True, "ev": [0.3, 0.3], "gamma": [1.1, 1.1]},
+        "noise": {"enabled": True, "sigma": [0.02, 0.02]},
+    }
     from omegaconf import OmegaConf
 
     for comp in on:
@@ -291,6 +338,7 @@ def test_appearance_variations_change_frames_reproducibly(default_scene):
 # ------------------------------------------------------------------------------------------------
 # Frames in a dataset
 
+
 def test_every_named_frame_exists_and_no_frame_lacks_a_row(rendered):
     m = json.loads((rendered / "manifest.json").read_text())
     assert m["sensors"]["camera"]["frames_rendered"] and m["render"]["enabled"]
@@ -306,15 +354,21 @@ def test_every_named_frame_exists_and_no_frame_lacks_a_row(rendered):
     import pyarrow as pa
 
     t = pa.concat_tables(tables)
-    col = {c: np.asarray(t.column(c).to_pylist(), object if c.endswith("name") else float)
-           for c in ("image_name", "depth_name", "timestamp", "flight_id", "tz", "terrain_elevation")}
+    col = {
+        c: np.asarray(t.column(c).to_pylist(), object if c.endswith("name") else float)
+        for c in ("image_name", "depth_name", "timestamp", "flight_id", "tz", "terrain_elevation")
+    }
     framed = np.array([n is not None for n in col["image_name"]])
     ts, fid = col["timestamp"][framed], col["flight_id"][framed].astype(int)
     # At 1 Hz on the 200 Hz rows: rows 0, 200, 400, 600 of each 3 s flight.
     assert sorted(set(np.round(ts, 6))) == [0.0, 1.0, 2.0, 3.0]
-    assert all(n == f"data_recordings/flight_{i:06d}/frame_{int(round(x)):06d}.png"
-               for n, i, x in zip(col["image_name"][framed], fid, ts))
-    for n, dn, tz, terr in list(zip(*(col[c][framed] for c in ("image_name", "depth_name", "tz", "terrain_elevation"))))[:6]:
+    assert all(
+        n == f"data_recordings/flight_{i:06d}/frame_{int(round(x)):06d}.png"
+        for n, i, x in zip(col["image_name"][framed], fid, ts)
+    )
+    for n, dn, tz, terr in list(
+        zip(*(col[c][framed] for c in ("image_name", "depth_name", "tz", "terrain_elevation")))
+    )[:6]:
         img = cv2.imread(str(rendered / n), cv2.IMREAD_UNCHANGED)
         assert img.shape == (240, 320, 3) and img.dtype == np.uint8
         d = cv2.imread(str(rendered / dn), cv2.IMREAD_UNCHANGED)
@@ -342,7 +396,10 @@ def test_missing_frames_make_a_rerun_redo_their_shard(rendered, tmp_path):
     # The flights of the shards kept from the first run still count their frames.
     assert m2["summary"]["frames"] == m["summary"]["frames"]
     assert [f["frames"] for f in m2["flights"]] == [f["frames"] for f in m["flights"]]
-    after = {s["path"]: (out / s["path"]).stat().st_mtime_ns for s in json.loads((out / "manifest.json").read_text())["shards"]}
+    after = {
+        s["path"]: (out / s["path"]).stat().st_mtime_ns
+        for s in json.loads((out / "manifest.json").read_text())["shards"]
+    }
     changed = [k for k in before if before[k] != after[k]]
     assert len(changed) == 1  # only the shard that named the missing frame was redone
 

@@ -8,22 +8,26 @@ import numpy as np
 import pytest
 from conftest import BATCH, run_flights
 
-from rfodg_jax.physics.engines import rigid_body
-from rfodg_jax.physics._mjx import mjx
 from rfodg_jax.flights.placement import PlacementConfig, place_flights
+from rfodg_jax.physics._mjx import mjx
+from rfodg_jax.physics.engines import rigid_body
 
 
 def _random_states(n, seed=0):
     rng = np.random.default_rng(seed)
     q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    f32 = lambda x: np.asarray(x, np.float32)
     xfrc = np.zeros((n, 2, 6))
     xfrc[:, 1, :3] = rng.normal(size=(n, 3))  # wind drag is a world force at the CoM
     xfrc[:, 1, 3:] = 0.1 * rng.normal(size=(n, 3))
-    return dict(qpos=f32(np.c_[rng.normal(size=(n, 3)) * 30.0, q]), qvel=f32(rng.normal(size=(n, 6)) * [3, 3, 3, 2, 2, 2]),
-                act=f32(rng.uniform(0, 8, (n, 4))), ctrl=f32(rng.uniform(-1, 9, (n, 4))),  # ctrl beyond its range too
-                xfrc_applied=f32(xfrc))
+    return dict(
+        qpos=f32(np.c_[rng.normal(size=(n, 3)) * 30.0, q]),
+        qvel=f32(rng.normal(size=(n, 6)) * [3, 3, 3, 2, 2, 2]),
+        act=f32(rng.uniform(0, 8, (n, 4))),
+        ctrl=f32(rng.uniform(-1, 9, (n, 4))),  # ctrl beyond its range too
+        xfrc_applied=f32(xfrc),
+    )
 
 
 @pytest.mark.parametrize("motor_lag", [True, False])
@@ -69,7 +73,7 @@ def test_rigid_body_flies_the_same_flights(sim):
     np.testing.assert_allclose(rows_rb["imu_meas"], rows_mjx["imu_meas"], atol=0.05)
     assert np.array_equal(np.isnan(rows_rb["gps_meas"]), np.isnan(rows_mjx["gps_meas"]))
     np.testing.assert_allclose(rows_rb["lidar_meas"], rows_mjx["lidar_meas"], atol=0.02, equal_nan=True)
-    err = lambda r: np.sqrt(np.mean(np.sum((r["pos_m"] - r["ref_pos_m"]) ** 2, -1), 0))  # noqa: E731
+    err = lambda r: np.sqrt(np.mean(np.sum((r["pos_m"] - r["ref_pos_m"]) ** 2, -1), 0))
     np.testing.assert_allclose(err(rows_rb), err(rows_mjx), atol=2e-4)
     assert (np.linalg.norm(np.diff(rows_rb["pos_m"], axis=0), axis=-1).sum(0) > 15.0).all()  # they fly
 
@@ -82,5 +86,5 @@ def test_rigid_body_refuses_terrain_contact():
 
     with pytest.raises(ConfigError, match="rigid_body has no terrain contact"):
         Settings.from_cfg(compose("physics.engine=rigid_body", "physics.terrain_contact=true"))
-    with pytest.raises(ConfigError, match="physics.engine must be one of"):
+    with pytest.raises(ConfigError, match=r"physics\.engine must be one of"):
         Settings.from_cfg(compose("physics.engine=bullet"))

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from conftest import BATCH, run_flights
 
-from rfodg_jax.physics import vehicle as quadrotor
 from rfodg_jax.core.math3d import quat_to_rot
 from rfodg_jax.flights.placement import PlacementConfig, place_flights
+from rfodg_jax.physics import vehicle as quadrotor
 
 
 @pytest.fixture(scope="module")

@@ -1,28 +1,28 @@
 """Sensor models: statistical and physical checks against the configured values, not snapshots."""
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import BATCH, run_flights, sensor_config, sensor_suite
 
-from rfodg_jax.physics import rollout
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import height_at, make_heightfield, ray_cast
+from rfodg_jax.flights.parametric import CIRCLE, Parametric, basis_from_normal
 from rfodg_jax.flights.placement import PlacementConfig, place_flights
+from rfodg_jax.physics import rollout
 from rfodg_jax.sensors import barometer, gps, imu, lidar
 from rfodg_jax.sensors.suite import SuiteConfig
 from rfodg_jax.sensors.truth import Truth
-from rfodg_jax.flights.parametric import CIRCLE, Parametric, basis_from_normal
 
 OFF = {f"{n}.noise": False for n in ("imu", "gps", "baro", "lidar")}
 PLACE = PlacementConfig(radius_m=(40.0, 120.0), clearance_m=(30.0, 50.0), margin_m=60.0)
 
 
 def still_truth(z=1000.0, R=None):
-    return Truth(jnp.array([0.0, 0.0, z]), jnp.eye(3) if R is None else R, jnp.zeros(3), jnp.zeros(3), jnp.zeros(3),
-                 jnp.zeros(3))
+    return Truth(
+        jnp.array([0.0, 0.0, z]), jnp.eye(3) if R is None else R, jnp.zeros(3), jnp.zeros(3), jnp.zeros(3), jnp.zeros(3)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -56,17 +56,24 @@ def test_hover_reads_plus_g_on_body_z(sim):
     c = np.array([float(hf.x0_m) + 1000.0, float(hf.y0_m) + 1000.0, 0.0])
     c[2] = float(height_at(hf, c[0], c[1])) + 60.0
     n, v1, v2 = basis_from_normal(jnp.array([0.0, 0.0, 1.0]))
-    one = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (BATCH,) + jnp.shape(x))  # noqa: E731
+    one = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (BATCH,) + jnp.shape(x))
     hover = Parametric(jnp.full(BATCH, CIRCLE, jnp.int32), one(c), one(n), one(v1), one(v2), one(1e-3), one(1e-5))
     rows, _ = run_flights(sim, hover, 3.0, sensors=sensor_suite(**OFF))
-    np.testing.assert_allclose(rows["imu_meas"][..., :3], np.broadcast_to([0.0, 0.0, 9.81], rows["imu_meas"][..., :3].shape),
-                               atol=2e-3)
+    np.testing.assert_allclose(
+        rows["imu_meas"][..., :3], np.broadcast_to([0.0, 0.0, 9.81], rows["imu_meas"][..., :3].shape), atol=2e-3
+    )
     np.testing.assert_allclose(rows["imu_meas"][..., 3:], 0.0, atol=1e-4)
 
 
 def test_imu_white_noise_sigma(sim, trajs, clean):
-    s = sensor_suite(**{"imu.accel_bias_turn_on_sigma_mps2": 0.0, "imu.gyro_bias_turn_on_sigma_radps": 0.0,
-                        "imu.accel_bias_random_walk_mps2_per_sqrt_s": 0.0, "imu.gyro_bias_random_walk_radps_per_sqrt_s": 0.0})
+    s = sensor_suite(
+        **{
+            "imu.accel_bias_turn_on_sigma_mps2": 0.0,
+            "imu.gyro_bias_turn_on_sigma_radps": 0.0,
+            "imu.accel_bias_random_walk_mps2_per_sqrt_s": 0.0,
+            "imu.gyro_bias_random_walk_radps_per_sqrt_s": 0.0,
+        }
+    )
     rows, _ = run_flights(sim, trajs, 10.0, sensors=s)
     ref, _ = clean
     err = rows["imu_meas"] - ref["imu_meas"]
@@ -77,19 +84,23 @@ def test_imu_white_noise_sigma(sim, trajs, clean):
 
 def _run_sensor(mod, cfg, truth, n_samples, n_keys, **kw):
     """Run one sensor's sample function n_samples times for n_keys independent flights."""
+
     def one(key):
         st = mod.init(cfg, jax.random.fold_in(key, 123))
 
         def body(st, k):
             st, m = mod.sample(cfg, st, jax.random.fold_in(key, k), truth, **kw)
             return st, (m, st)
+
         return jax.lax.scan(body, st, jnp.arange(n_samples))[1]
+
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), n_keys))
 
 
 def test_imu_bias_random_walk_grows_as_sqrt_t():
-    cfg = imu.ImuConfig.from_cfg(sensor_config(**{"imu.accel_bias_turn_on_sigma_mps2": 0.0,
-                                                  "imu.gyro_bias_turn_on_sigma_radps": 0.0}).imu)
+    cfg = imu.ImuConfig.from_cfg(
+        sensor_config(**{"imu.accel_bias_turn_on_sigma_mps2": 0.0, "imu.gyro_bias_turn_on_sigma_radps": 0.0}).imu
+    )
     _, st = _run_sensor(imu, cfg, still_truth(), 2000, 512)  # 10 s at 200 Hz
     b = np.asarray(st.accel_bias_mps2)  # (keys, samples, 3)
     for t_s in (2.5, 5.0, 10.0):
@@ -109,7 +120,9 @@ def test_imu_turn_on_bias_sigma():
 
 @pytest.mark.parametrize("fraction", [0.0, 0.8, 1.0])
 def test_gps_sigma_and_gauss_markov_correlation(fraction):
-    cfg = gps.GpsConfig.from_cfg(sensor_config(**{"gps.correlated_fraction": fraction, "gps.correlation_time_s": 4.0}).gps)
+    cfg = gps.GpsConfig.from_cfg(
+        sensor_config(**{"gps.correlated_fraction": fraction, "gps.correlation_time_s": 4.0}).gps
+    )
     truth = still_truth()
     meas, st = _run_sensor(gps, cfg, truth, 400, 256)  # 80 s at 5 Hz
     err = np.asarray(meas) - np.asarray(gps.antenna_w(cfg, truth))
@@ -185,16 +198,22 @@ def test_lidar_on_the_real_taif_dem(taif_dem):
     z = np.asarray(height_at(hf, jnp.asarray(x), jnp.asarray(y))) + rng.uniform(20, 100, n)
     roll, pitch = rng.uniform(-0.25, 0.25, (2, n))
     cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-    R = np.stack([np.stack([cp, sp * sr, sp * cr], -1), np.stack([0 * cp, cr, -sr], -1),
-                  np.stack([-sp, cp * sr, cp * cr], -1)], 1)  # Ry(pitch) Rx(roll), (n, 3, 3)
+    R = np.stack(
+        [np.stack([cp, sp * sr, sp * cr], -1), np.stack([0 * cp, cr, -sr], -1), np.stack([-sp, cp * sr, cp * cr], -1)],
+        1,
+    )  # Ry(pitch) Rx(roll), (n, 3, 3)
 
     def one(p, R, key):
         t = Truth(p, R, jnp.zeros(3), jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
         return lidar.sample(cfg, None, key, t, hf)[1][0]
 
     p = np.stack([x, y, z], -1)
-    rng_m = np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(p, jnp.float32), jnp.asarray(R, jnp.float32),
-                                               jax.random.split(jax.random.PRNGKey(0), n)), np.float64)
+    rng_m = np.asarray(
+        jax.jit(jax.vmap(one))(
+            jnp.asarray(p, jnp.float32), jnp.asarray(R, jnp.float32), jax.random.split(jax.random.PRNGKey(0), n)
+        ),
+        np.float64,
+    )
     ok = np.isfinite(rng_m)
     assert ok.mean() > 0.95
     along = rng_m[ok] + 0.1  # the beam starts 0.1 m below base_link, along body -z
@@ -217,8 +236,9 @@ def test_ray_cast_agrees_with_mujoco_ray(sim):
     o[:, 2] = np.asarray(height_at(hf, jnp.asarray(o[:, 0]), jnp.asarray(o[:, 1]))) + rng.uniform(10, 100, n)
     d = np.stack([rng.uniform(-0.4, 0.4, n), rng.uniform(-0.4, 0.4, n), -np.ones(n)], -1)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    t, ok = jax.jit(jax.vmap(lambda o, d: ray_cast(hf, o, d, 0.1, 400.0)))(jnp.asarray(o, jnp.float32),
-                                                                           jnp.asarray(d, jnp.float32))
+    t, ok = jax.jit(jax.vmap(lambda o, d: ray_cast(hf, o, d, 0.1, 400.0)))(
+        jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    )
     errs = []
     for i in range(n):
         gid = np.zeros(1, np.int32)
@@ -275,19 +295,22 @@ def test_one_compilation_serves_every_chunk(sim, trajs):
     assert rollout.simulate_chunk._cache_size() == before
 
 
-@pytest.mark.parametrize("override,text", [
-    ({"imu.accel_noise_sigma_mps2": -0.1}, "must be ≥ 0"),
-    ({"gps.horizontal_sigma_m": -1.0}, "must be ≥ 0"),
-    ({"baro.altitude_noise_sigma_m": float("nan")}, "must be ≥ 0"),
-    ({"lidar.range_noise_sigma_m": -0.02}, "must be ≥ 0"),
-    ({"imu.rate_hz": 400.0}, "above physics.rate_hz"),
-    ({"gps.rate_hz": 0.0}, "must be > 0"),
-    ({"baro.rate_hz": -5.0}, "must be > 0"),
-    ({"lidar.min_range_m": 150.0}, "min_range_m < max_range_m"),
-    ({"gps.correlated_fraction": 1.5}, "in [0, 1]"),
-    ({"camera.rate_hz": 3.0}, "must divide output.row_rate_hz"),
-    ({"gps.dropout.duration_s": [5.0, 1.0]}, "duration_s"),
-])
+@pytest.mark.parametrize(
+    "override,text",
+    [
+        ({"imu.accel_noise_sigma_mps2": -0.1}, "must be ≥ 0"),
+        ({"gps.horizontal_sigma_m": -1.0}, "must be ≥ 0"),
+        ({"baro.altitude_noise_sigma_m": float("nan")}, "must be ≥ 0"),
+        ({"lidar.range_noise_sigma_m": -0.02}, "must be ≥ 0"),
+        ({"imu.rate_hz": 400.0}, "above physics.rate_hz"),
+        ({"gps.rate_hz": 0.0}, "must be > 0"),
+        ({"baro.rate_hz": -5.0}, "must be > 0"),
+        ({"lidar.min_range_m": 150.0}, "min_range_m < max_range_m"),
+        ({"gps.correlated_fraction": 1.5}, "in [0, 1]"),
+        ({"camera.rate_hz": 3.0}, "must divide output.row_rate_hz"),
+        ({"gps.dropout.duration_s": [5.0, 1.0]}, "duration_s"),
+    ],
+)
 def test_bad_sensor_config_is_refused(override, text):
     with pytest.raises(ConfigError, match=text.replace("[", r"\[").replace("]", r"\]")):
         SuiteConfig.from_cfg(sensor_config(**override), 200.0, 200.0)

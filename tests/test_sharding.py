@@ -11,16 +11,27 @@ import numpy as np
 import pytest
 from conftest import REPO
 
-JOB = ["trajectory.num_flights=5", "trajectory.duration_s=3", "output.flights_per_shard=2", "output.progress=false",
-       "render.appearance.noise.enabled=true"]
+JOB = [
+    "trajectory.num_flights=5",
+    "trajectory.duration_s=3",
+    "output.flights_per_shard=2",
+    "output.progress=false",
+    "render.appearance.noise.enabled=true",
+]
 
 
 def run(tmp_path, name, devices, *args):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
     out = tmp_path / name
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "generate.py"), *JOB, *args, f"output.dir={out}"],
-                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "generate.py"), *JOB, *args, f"output.dir={out}"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r.stdout + r.stderr
 

@@ -20,9 +20,21 @@ JOB = ["trajectory.num_flights=2", "trajectory.duration_s=1", "render.enabled=fa
 def sweep(tmp_path, *args):
     # the jobs share a persistent compilation cache (rfodg_jax.job.compile_cache), here a private one
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "RFODG_XLA_CACHE": str(tmp_path / "xla")}
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "generate.py"), "-m", *args, *JOB,
-                        f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=tmp_path, env=env, capture_output=True,
-                       text=True, timeout=900)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "scripts" / "generate.py"),
+            "-m",
+            *args,
+            *JOB,
+            f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
     return tmp_path / "sweep", r
 
@@ -58,8 +70,9 @@ def test_joblib_sweep_writes_one_indexed_dataset_per_job(tmp_path):
 
 @pytest.mark.slow
 def test_submitit_local_sweep(tmp_path):
-    root, _ = sweep(tmp_path, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=15",
-                    "trajectory=circle,lemniscate")
+    root, _ = sweep(
+        tmp_path, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=15", "trajectory=circle,lemniscate"
+    )
     _, manifests = check_sweep(root, 2)
     assert [{f["type"] for f in m["flights"]} for m in manifests] == [{"circle"}, {"lemniscate"}]
     assert manifests[0]["seed"] == manifests[1]["seed"] == 0  # one seed, disjoint flight ids: independent draws

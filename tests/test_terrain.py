@@ -6,10 +6,10 @@ import rasterio
 from conftest import hills, write_tif
 from rasterio.transform import from_origin
 
-from rfodg_jax.terrain import default_region
-from rfodg_jax.terrain import region as terrain
 from rfodg_jax.core.errors import TerrainError
 from rfodg_jax.core.heightfield import height_at
+from rfodg_jax.terrain import default_region
+from rfodg_jax.terrain import region as terrain
 
 
 def test_taif_heights_match_rasterio_sampling(taif_dem):
@@ -41,8 +41,9 @@ def test_projected_float_dem_with_holes_is_filled_and_counted(tmp_path):
     z = hills(60, 80, seed=1)
     z[20:24, 30:35] = np.nan  # a void
     z[40, 10] = -9999.0  # a nodata pixel
-    dem = write_tif(tmp_path / "utm.tif", z, crs="EPSG:32637", transform=from_origin(500000, 2350000, 20, 20),
-                    nodata=-9999.0)
+    dem = write_tif(
+        tmp_path / "utm.tif", z, crs="EPSG:32637", transform=from_origin(500000, 2350000, 20, 20), nodata=-9999.0
+    )
     region = terrain.load_region(dem)
     assert region.nodata_filled == 4 * 5 + 1
     assert np.isfinite(region.dem_m).all()
@@ -108,8 +109,13 @@ def test_bad_dem_is_refused_with_the_file_named(tmp_path, case):
         terrain.load_region(p)
     msg = str(e.value)
     assert str(p) in msg
-    assert {"missing": "not found", "no_crs": "no coordinate reference system", "all_nodata": "nodata",
-            "bands": "3 bands", "not_raster": "not a raster"}[case] in msg
+    assert {
+        "missing": "not found",
+        "no_crs": "no coordinate reference system",
+        "all_nodata": "nodata",
+        "bands": "3 bands",
+        "not_raster": "not a raster",
+    }[case] in msg
 
 
 def test_heightfield_matches_mujoco_ray_on_grid_lines(sim):

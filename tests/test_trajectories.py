@@ -2,7 +2,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rfodg_jax.flights.parametric import CIRCLE, LEMNISCATE, Parametric, basis_from_normal, derivatives, position, reference
+from rfodg_jax.flights.parametric import (
+    CIRCLE,
+    LEMNISCATE,
+    Parametric,
+    basis_from_normal,
+    derivatives,
+    position,
+    reference,
+)
 
 
 def level(kind, c=(10.0, -20.0, 900.0), r=50.0, w=0.2):

@@ -10,20 +10,28 @@ import numpy as np
 import pytest
 from conftest import BATCH, TINY, cfg, run_flights
 
+from rfodg_jax.flights.placement import PlacementConfig, flight_keys, place_flights
 from rfodg_jax.physics import rollout
 from rfodg_jax.physics import wind as W
-from rfodg_jax.flights.placement import PlacementConfig, flight_keys, place_flights
 from rfodg_jax.sensors import barometer
 from rfodg_jax.sensors.truth import Truth
 
-STEADY = W.WindConfig(enabled=True, speed_mps=(5.0, 5.0), direction_deg=(270.0, 270.0), gusts_per_min=0.0,
-                      drag_linear_n_per_mps=0.5, drag_quadratic_n_per_mps2=0.0)
+STEADY = W.WindConfig(
+    enabled=True,
+    speed_mps=(5.0, 5.0),
+    direction_deg=(270.0, 270.0),
+    gusts_per_min=0.0,
+    drag_linear_n_per_mps=0.5,
+    drag_quadratic_n_per_mps2=0.0,
+)
 
 
 def test_free_body_in_steady_wind_reaches_wind_speed_with_the_drag_time_constant(sim):
     """Gravity and thrust off: only the drag acts, m dv/dt = −c (v − W), so v = W (1 − e^(−t c/m))."""
     model = sim["model"]
-    model = model.replace(opt=model.opt.replace(gravity=jnp.zeros(3)), actuator_gear=jnp.zeros_like(model.actuator_gear))
+    model = model.replace(
+        opt=model.opt.replace(gravity=jnp.zeros(3)), actuator_gear=jnp.zeros_like(model.actuator_gear)
+    )
     cfg_ = PlacementConfig(radius_m=(60.0, 60.0), clearance_m=(80.0, 80.0), margin_m=300.0)
     trajs, _ = place_flights(3, np.arange(1), sim["hf"], cfg_)
     trajs = jax.tree_util.tree_map(jnp.asarray, trajs)
@@ -31,7 +39,9 @@ def test_free_body_in_steady_wind_reaches_wind_speed_with_the_drag_time_constant
     st = rollout.init_flights(model, sim["cp"], sc, trajs, flight_keys(0, [0]))
     d = st.data
     st = dataclasses.replace(st, data=d.replace(qvel=jnp.zeros_like(d.qvel)))
-    step = jax.vmap(lambda tr, s, i: rollout.flight_step(model, sim["hf"], sim["cp"], sc, tr, s, i)[0], in_axes=(0, 0, None))
+    step = jax.vmap(
+        lambda tr, s, i: rollout.flight_step(model, sim["hf"], sim["cp"], sc, tr, s, i)[0], in_axes=(0, 0, None)
+    )
 
     @jax.jit
     def fly(st):
@@ -52,10 +62,11 @@ def _series(wcfg, V, h, dt, n_steps, n_series=128, seed=0):
         def body(turb, k):
             out = W.turbulence_out(turb, sigma, L, V)
             return W.turbulence_step(turb, jax.random.normal(k, (5,)), dt, V, L), out
+
         return jax.lax.scan(body, jnp.zeros(5), jax.random.split(key, n_steps))[1]
 
     x = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(seed), n_series))
-    return np.asarray(x)[:, n_steps // 10:], np.asarray(sigma), np.asarray(L)  # drop the start-up
+    return np.asarray(x)[:, n_steps // 10 :], np.asarray(sigma), np.asarray(L)  # drop the start-up
 
 
 def test_dryden_variances_correlation_lengths_and_spectra():
@@ -64,14 +75,17 @@ def test_dryden_variances_correlation_lengths_and_spectra():
     x, sigma, L = _series(wcfg, V, h, dt, 60000)
     T = L / V
     var = x.reshape(-1, 3).var(0)
-    np.testing.assert_allclose(var, sigma ** 2, rtol=0.10)
+    np.testing.assert_allclose(var, sigma**2, rtol=0.10)
 
     def acf(s, lag):
         return float((s[:, :-lag] * s[:, lag:]).mean() / (s * s).mean()) if lag else 1.0
 
     # u: e-folding at T_u; v, w: R(τ) = σ²(1 − τ/2T) e^(−τ/T), zero at τ = 2T.
-    for comp, model in ((0, lambda tau: np.exp(-tau / T[0])), (1, lambda tau: (1 - tau / (2 * T[1])) * np.exp(-tau / T[1])),
-                        (2, lambda tau: (1 - tau / (2 * T[2])) * np.exp(-tau / T[2]))):
+    for comp, model in (
+        (0, lambda tau: np.exp(-tau / T[0])),
+        (1, lambda tau: (1 - tau / (2 * T[1])) * np.exp(-tau / T[1])),
+        (2, lambda tau: (1 - tau / (2 * T[2])) * np.exp(-tau / T[2])),
+    ):
         s = x[..., comp]
         lags = np.unique(np.round(np.array([0.25, 0.5, 1.0, 1.5]) * T[comp] / dt).astype(int))
         for lag in lags:
@@ -101,21 +115,30 @@ def test_dryden_variances_correlation_lengths_and_spectra():
         for fc in np.array([3.0, 10.0]) * corner:
             i = np.argmin(np.abs(f - fc))
             band = slice(max(i - 2, 1), i + 3)  # a few bins, to average the estimate's scatter
-            got = p[band].mean() / p[i0 - 1:i0 + 2].mean()
-            want = shape[band].mean() / shape[i0 - 1:i0 + 2].mean()
+            got = p[band].mean() / p[i0 - 1 : i0 + 2].mean()
+            want = shape[band].mean() / shape[i0 - 1 : i0 + 2].mean()
             assert abs(got / want - 1) < 0.25, (comp, fc, got, want)
 
 
 def test_barometer_sees_dynamic_pressure_where_configured():
     from conftest import sensor_config
 
-    c = barometer.BaroConfig.from_cfg(sensor_config(**{"baro.noise": False, "baro.dynamic_pressure_coefficient": -0.4}).baro)
-    t = Truth(jnp.array([0.0, 0.0, 900.0]), jnp.eye(3), jnp.array([3.0, 0.0, 0.0]), jnp.zeros(3), jnp.zeros(3), jnp.zeros(3),
-              jnp.array([-5.0, 0.0, 0.0]))
+    c = barometer.BaroConfig.from_cfg(
+        sensor_config(**{"baro.noise": False, "baro.dynamic_pressure_coefficient": -0.4}).baro
+    )
+    t = Truth(
+        jnp.array([0.0, 0.0, 900.0]),
+        jnp.eye(3),
+        jnp.array([3.0, 0.0, 0.0]),
+        jnp.zeros(3),
+        jnp.zeros(3),
+        jnp.zeros(3),
+        jnp.array([-5.0, 0.0, 0.0]),
+    )
     _, m = barometer.sample(c, barometer.init(c, None), jax.random.PRNGKey(0), t)
     p0 = float(barometer.true_pressure_pa(c, 900.0))
     rho = p0 / (287.053 * (288.15 - 0.0065 * 900.0))
-    assert float(m[0]) - p0 == pytest.approx(-0.4 * 0.5 * rho * 8.0 ** 2, rel=1e-3)
+    assert float(m[0]) - p0 == pytest.approx(-0.4 * 0.5 * rho * 8.0**2, rel=1e-3)
     still = dataclasses.replace(t, air_w=None)
     assert float(barometer.sample(c, barometer.init(c, None), jax.random.PRNGKey(0), still)[1][0]) == pytest.approx(p0)
 
@@ -135,9 +158,13 @@ def test_tracking_degrades_with_intensity_but_stays_bounded(sim):
         err = np.linalg.norm(rows["pos_m"] - rows["ref_pos_m"], axis=-1)
         dpos = np.linalg.norm(rows["pos_m"] - calm["pos_m"], axis=-1)
         datt = np.degrees(np.abs(rows["rpy_rad"][..., :2] - calm["rpy_rad"][..., :2]))
-        stats[level] = {"rms_m": float(np.sqrt((err ** 2).mean())), "max_m": float(err.max()),
-                        "dev_rms_m": float(np.sqrt((dpos ** 2).mean())), "att_dev_rms_deg": float(np.sqrt((datt ** 2).mean())),
-                        "crashed": bool(states.crashed.any())}
+        stats[level] = {
+            "rms_m": float(np.sqrt((err**2).mean())),
+            "max_m": float(err.max()),
+            "dev_rms_m": float(np.sqrt((dpos**2).mean())),
+            "att_dev_rms_deg": float(np.sqrt((datt**2).mean())),
+            "crashed": bool(states.crashed.any()),
+        }
         assert np.abs(rows["wind_mps"]).max() > 1.0
     print("wind tracking (20 s, 8 flights, 5 m/s mean wind, 2 gusts/min):", stats)
     for key in ("dev_rms_m", "att_dev_rms_deg"):

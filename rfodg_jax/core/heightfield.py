@@ -40,7 +40,7 @@ class Heightfield:
 
 
 def make_heightfield(z_south_up_m, x0_m, y0_m, dx_m, dy_m) -> Heightfield:
-    f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    f32 = lambda v: jnp.asarray(v, jnp.float32)
     z = np.asarray(z_south_up_m, np.float32)
     cells = np.stack([z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]], -1)
     return Heightfield(f32(z), f32(x0_m), f32(y0_m), f32(dx_m), f32(dy_m), f32(cells))
@@ -69,16 +69,15 @@ def inside(hf: Heightfield, x_m, y_m, margin_m=0.0):
     ny, nx = hf.z_m.shape
     x1 = hf.x0_m + (nx - 1) * hf.dx_m
     y1 = hf.y0_m + (ny - 1) * hf.dy_m
-    return (
-        (x_m >= hf.x0_m + margin_m) & (x_m <= x1 - margin_m) & (y_m >= hf.y0_m + margin_m) & (y_m <= y1 - margin_m)
-    )
+    return (x_m >= hf.x0_m + margin_m) & (x_m <= x1 - margin_m) & (y_m >= hf.y0_m + margin_m) & (y_m <= y1 - margin_m)
 
 
 MARCH_FORMS = ("vector", "early_exit", "unrolled")
 
 
-def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 128, n_refine: int = 24,
-             march: str = "vector"):
+def ray_cast(
+    hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 128, n_refine: int = 24, march: str = "vector"
+):
     """Ray parameter t of the first intersection of origin_m + t·direction with the bilinear
     terrain surface, for t in [t_min, t_max] (t is in units of |direction|: metres for a unit
     direction, z-depth for a camera ray whose optical-z component is 1).
@@ -115,6 +114,7 @@ def ray_cast(hf: Heightfield, origin_m, direction, t_min, t_max, n_steps: int = 
     starts_below = gap(t_min) <= 0.0
 
     if march == "early_exit":
+
         def more(c):
             i, found = c
             return (i < n_steps) & ~found

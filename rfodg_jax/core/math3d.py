@@ -19,22 +19,26 @@ import numpy as np
 def quat_to_rot(q_wxyz):
     """Rotation matrix (body→world) of a unit quaternion (w, x, y, z)."""
     w, x, y, z = q_wxyz
-    return jnp.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rot_to_quat(R):
     """Unit quaternion (w, x, y, z) of a rotation matrix, with w ≥ 0 (Shepperd's method)."""
     tr = R[0, 0] + R[1, 1] + R[2, 2]
-    cands = jnp.array([
-        [1 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]],
-        [R[2, 1] - R[1, 2], 1 + R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]],
-        [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1 - R[0, 0] + R[1, 1] - R[2, 2], R[1, 2] + R[2, 1]],
-        [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1 - R[0, 0] - R[1, 1] + R[2, 2]],
-    ])
+    cands = jnp.array(
+        [
+            [1 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]],
+            [R[2, 1] - R[1, 2], 1 + R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]],
+            [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1 - R[0, 0] + R[1, 1] - R[2, 2], R[1, 2] + R[2, 1]],
+            [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1 - R[0, 0] - R[1, 1] + R[2, 2]],
+        ]
+    )
     i = jnp.argmax(jnp.array([tr, R[0, 0], R[1, 1], R[2, 2]]))
     q = cands[i]
     q = q / jnp.linalg.norm(q)
@@ -45,8 +49,14 @@ def quat_mul(a, b):
     """Hamilton product a ⊗ b of quaternions (w, x, y, z)."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
 
 
 def quat_integrate(q, omega_b_radps, dt_s):
@@ -77,15 +87,31 @@ def rpy_to_matrix(rpy) -> np.ndarray:
     """Rotation matrix of fixed-axis roll-pitch-yaw (R = Rz(yaw) Ry(pitch) Rx(roll)), ROS convention."""
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def rpy_to_quat_wxyz(roll, pitch, yaw) -> np.ndarray:
     """Quaternion (w, x, y, z) of the same fixed-axis roll-pitch-yaw; arrays broadcast, last axis 4."""
-    cr, sr, cp, sp, cy, sy = (np.cos(np.multiply(roll, 0.5)), np.sin(np.multiply(roll, 0.5)),
-                              np.cos(np.multiply(pitch, 0.5)), np.sin(np.multiply(pitch, 0.5)),
-                              np.cos(np.multiply(yaw, 0.5)), np.sin(np.multiply(yaw, 0.5)))
-    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy], -1)
+    cr, sr, cp, sp, cy, sy = (
+        np.cos(np.multiply(roll, 0.5)),
+        np.sin(np.multiply(roll, 0.5)),
+        np.cos(np.multiply(pitch, 0.5)),
+        np.sin(np.multiply(pitch, 0.5)),
+        np.cos(np.multiply(yaw, 0.5)),
+        np.sin(np.multiply(yaw, 0.5)),
+    )
+    return np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        -1,
+    )

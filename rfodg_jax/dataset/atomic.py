@@ -11,8 +11,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -38,9 +38,8 @@ def atomic_path(path, keep_suffix: bool = False) -> Iterator[Path]:
 
 
 def write_bytes_atomic(path, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
 
 
 def write_text_atomic(path, text: str) -> None:
@@ -50,8 +49,9 @@ def write_text_atomic(path, text: str) -> None:
 
 def write_json_atomic(path, obj, indent: int | None = 1) -> None:
     """``obj`` as JSON (NumPy scalars and arrays allowed; NaN and Inf refused)."""
-    write_text_atomic(path, json.dumps(obj, indent=indent, sort_keys=False, allow_nan=False,
-                                       default=_json_default) + "\n")
+    write_text_atomic(
+        path, json.dumps(obj, indent=indent, sort_keys=False, allow_nan=False, default=_json_default) + "\n"
+    )
 
 
 def _json_default(o):

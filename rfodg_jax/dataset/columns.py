@@ -45,17 +45,45 @@ def _xyz(prefix: str) -> tuple:
 
 _PAPER = [
     Column("timestamp", F64, "simulation time since the flight's start, s", required=True, paper=True),
-    Column("image_name", STR, "camera frame of this row, relative path; null on rows without a frame", required=True,
-           paper=True),
-    *_vec(("tx", "ty", "tz"), F32, "pos_m", ("ground-truth position, world x (east), m", "world y (north), m",
-                                            "world z, m AMSL"), True, True),
+    Column(
+        "image_name",
+        STR,
+        "camera frame of this row, relative path; null on rows without a frame",
+        required=True,
+        paper=True,
+    ),
+    *_vec(
+        ("tx", "ty", "tz"),
+        F32,
+        "pos_m",
+        ("ground-truth position, world x (east), m", "world y (north), m", "world z, m AMSL"),
+        True,
+        True,
+    ),
     *_vec(_xyz("vel_"), F32, "vel_mps", ("ground-truth velocity, world frame, m/s",), True, True),
-    *_vec(_xyz("orientation_"), F32, "rpy_rad", ("roll, rad (Z-Y-X intrinsic, body→world)", "pitch, rad",
-                                                 "yaw, rad (0 = facing east, counter-clockwise)"), True, True),
-    *(Column(n, F32, d, "imu_meas", 3 + j, True, True) for j, (n, d) in enumerate(zip(
-        _xyz("angular_vel_"), ("IMU gyro measurement, body frame (imu_link), rad/s", "", "")))),
-    *(Column(n, F32, d, "imu_meas", j, True, True) for j, (n, d) in enumerate(zip(
-        _xyz("linear_acc_"), ("IMU accelerometer measurement (specific force), body frame (imu_link), m/s²", "", "")))),
+    *_vec(
+        _xyz("orientation_"),
+        F32,
+        "rpy_rad",
+        ("roll, rad (Z-Y-X intrinsic, body→world)", "pitch, rad", "yaw, rad (0 = facing east, counter-clockwise)"),
+        True,
+        True,
+    ),
+    *(
+        Column(n, F32, d, "imu_meas", 3 + j, True, True)
+        for j, (n, d) in enumerate(
+            zip(_xyz("angular_vel_"), ("IMU gyro measurement, body frame (imu_link), rad/s", "", ""))
+        )
+    ),
+    *(
+        Column(n, F32, d, "imu_meas", j, True, True)
+        for j, (n, d) in enumerate(
+            zip(
+                _xyz("linear_acc_"),
+                ("IMU accelerometer measurement (specific force), body frame (imu_link), m/s²", "", ""),
+            )
+        )
+    ),
     Column("latitude", F64, "GPS measurement, WGS84 latitude, deg (NaN during a dropout)", required=True, paper=True),
     Column("longitude", F64, "GPS measurement, WGS84 longitude, deg", required=True, paper=True),
     Column("lidar_range", F32, "LiDAR range measurement, m (NaN: no return)", "lidar_meas", 0, True, True),
@@ -64,15 +92,20 @@ _PAPER = [
 
 _OURS = [
     Column("flight_id", I64, "flight number, unique in the dataset", required=True),
-    *_vec(("qw", "qx", "qy", "qz"), F32, "quat_wxyz", ("ground-truth attitude quaternion body→world (w, x, y, z)",),
-          True),
+    *_vec(
+        ("qw", "qx", "qy", "qz"), F32, "quat_wxyz", ("ground-truth attitude quaternion body→world (w, x, y, z)",), True
+    ),
     Column("gt_latitude", F64, "ground-truth WGS84 latitude, deg", required=True),
     Column("gt_longitude", F64, "ground-truth WGS84 longitude, deg", required=True),
     Column("gt_amsl", F32, "ground-truth height above mean sea level, m", required=True),
     Column("terrain_elevation", F32, "DEM height under the vehicle (bilinear), m AMSL", "terrain_m", required=True),
     *_vec(_xyz("gt_angular_vel_"), F32, "omega_radps", ("ground-truth angular velocity, body frame (FLU), rad/s",)),
-    *_vec(_xyz("gt_linear_acc_"), F32, "gt_specific_force_mps2",
-          ("ground-truth specific force at the centre of mass, body frame, m/s²",)),
+    *_vec(
+        _xyz("gt_linear_acc_"),
+        F32,
+        "gt_specific_force_mps2",
+        ("ground-truth specific force at the centre of mass, body frame, m/s²",),
+    ),
     Column("crashed", BOOL, "true from the physics step the vehicle touched the terrain on", "crashed"),
     Column("gps_altitude", F32, "GPS measurement, altitude AMSL, m", "gps_meas", 2, required=True),
     Column("baro_pressure", F64, "barometer static pressure measurement, Pa", "baro_meas", 0, required=True),
@@ -81,9 +114,16 @@ _OURS = [
     Column("baro_stamp", F64, "time of the barometer sample this row holds, s", required=True),
     Column("lidar_stamp", F64, "time of the LiDAR sample this row holds, s", required=True),
     Column("depth_name", STR),
-    *_vec(_xyz("wind_"), F32, "wind_mps", ("true wind at the vehicle, world frame (east), m/s (0 in still air)",
-                                           "true wind at the vehicle, world frame (north), m/s",
-                                           "true wind at the vehicle, up, m/s")),
+    *_vec(
+        _xyz("wind_"),
+        F32,
+        "wind_mps",
+        (
+            "true wind at the vehicle, world frame (east), m/s (0 in still air)",
+            "true wind at the vehicle, world frame (north), m/s",
+            "true wind at the vehicle, up, m/s",
+        ),
+    ),
 ]
 
 COLUMNS: list[Column] = _PAPER + _OURS
@@ -104,7 +144,6 @@ SPOOL_ONLY: list[Column] = [
     Column("gps_y", F32, source="gps_meas", component=1),
     *(Column(f"{n}_k", pa.int32(), source=f"{n}_k") for n in STAMPED_SENSORS),
 ]
-
 
 
 def _device_dtype(c: Column) -> np.dtype:

@@ -27,8 +27,9 @@ IMU = ("linear_acc_x", "linear_acc_y", "linear_acc_z", "angular_vel_x", "angular
 class FrameDataset:
     """Frames of a dataset folder; ``window_s`` of rows centred on each frame's row."""
 
-    def __init__(self, root, window_s: float = 1.0, depth: bool = False, transform=None, flights=None,
-                 cache_flights: int = 8):
+    def __init__(
+        self, root, window_s: float = 1.0, depth: bool = False, transform=None, flights=None, cache_flights: int = 8
+    ):
         self.ds = Dataset(root)
         self.depth = depth
         self.transform = transform
@@ -108,8 +109,17 @@ def collate(items: list) -> dict:
     return out
 
 
-def sequence_batches(root, columns=IMU, seq_len: int = 200, batch_size: int = 32, stride: int | None = None,
-                     shuffle: bool = True, seed: int = 0, as_jax: bool = False, drop_last: bool = True):
+def sequence_batches(
+    root,
+    columns=IMU,
+    seq_len: int = 200,
+    batch_size: int = 32,
+    stride: int | None = None,
+    shuffle: bool = True,
+    seed: int = 0,
+    as_jax: bool = False,
+    drop_last: bool = True,
+):
     """Yield ``(x, flight_ids, start_rows)``: x (batch, seq_len, len(columns)) float32 windows cut from
     whole flights (a window never crosses flights), ``stride`` rows apart (default: seq_len)."""
     ds = Dataset(root)
@@ -126,7 +136,7 @@ def sequence_batches(root, columns=IMU, seq_len: int = 200, batch_size: int = 32
         if shuffle:
             rng.shuffle(starts)
         for s0 in starts:
-            buf_x.append(x[s0:s0 + seq_len])
+            buf_x.append(x[s0 : s0 + seq_len])
             buf_f.append(fid)
             buf_r.append(int(s0))
             if len(buf_x) == batch_size:

@@ -25,8 +25,12 @@ def engine_info() -> dict:
         out = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
         if out.returncode == 0:
             rev = out.stdout.strip()
-            dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            dirty = subprocess.run(
+                ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+            ).stdout.strip()
             if dirty:
                 rev += "-dirty"
     except (OSError, subprocess.SubprocessError):
@@ -47,8 +51,9 @@ def content_config(cfg: dict) -> dict:
 def fingerprint(cfg: dict) -> str:
     """sha256 of the content-defining config and the engine version: equal fingerprints mean
     the same rows."""
-    blob = json.dumps({"config": content_config(cfg), "version": rfodg_jax.__version__,
-                       "format": FORMAT_VERSION}, sort_keys=True)
+    blob = json.dumps(
+        {"config": content_config(cfg), "version": rfodg_jax.__version__, "format": FORMAT_VERSION}, sort_keys=True
+    )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

@@ -12,8 +12,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from rfodg_jax.dataset.columns import PAPER_COLUMNS, REQUIRED_EXTRA
 from rfodg_jax.core.errors import RfodgError
+from rfodg_jax.dataset.columns import PAPER_COLUMNS, REQUIRED_EXTRA
+
 
 def sample_rows(stamp: np.ndarray) -> np.ndarray:
     """Rows that hold a sensor sample their predecessor did not: the zero-order hold of a
@@ -45,14 +46,18 @@ class Dataset:
         except ValueError as e:
             raise DatasetError(f"{man} is not valid JSON: {e}") from None
         if require_complete and not self.manifest.get("complete"):
-            raise DatasetError(f"{self.root}: the dataset is incomplete (an interrupted run); rerun the same "
-                               "generate command to finish it")
+            raise DatasetError(
+                f"{self.root}: the dataset is incomplete (an interrupted run); rerun the same "
+                "generate command to finish it"
+            )
         shards = self.manifest.get("shards", [])
         if require_complete:
             missing = [s["path"] for s in shards if not (self.root / s["path"]).is_file()]
             if missing:
-                raise DatasetError(f"{self.root}: {len(missing)} shard(s) listed in manifest.json are missing: "
-                                   f"{', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}")
+                raise DatasetError(
+                    f"{self.root}: {len(missing)} shard(s) listed in manifest.json are missing: "
+                    f"{', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}"
+                )
         self._shard_of = {fid: s["path"] for s in shards for fid in s["flight_ids"]}
 
     @property
@@ -84,8 +89,10 @@ class Dataset:
             raise DatasetError(f"shard {path} breaks the column schema: missing the paper's column(s) {missing}")
         bad = next((i for i, (a, b) in enumerate(zip(names, PAPER_COLUMNS)) if a != b), None)
         if bad is not None:
-            raise DatasetError(f"shard {path} breaks the column schema: column {bad} is {names[bad]!r} where the "
-                               f"paper's order has {PAPER_COLUMNS[bad]!r}")
+            raise DatasetError(
+                f"shard {path} breaks the column schema: column {bad} is {names[bad]!r} where the "
+                f"paper's order has {PAPER_COLUMNS[bad]!r}"
+            )
         missing = [c for c in REQUIRED_EXTRA if c not in names]
         if missing:
             raise DatasetError(f"shard {path} breaks the column schema: missing column(s) {missing}")
@@ -95,8 +102,9 @@ class Dataset:
         """Yield (flight_id, {column: NumPy array}) for every flight, reading each shard once (in
         the shards' order; flights in a shard sorted by flight_id)."""
         for shard in shards if shards is not None else self.shard_paths:
-            t = pq.read_table(self.root / shard, columns=None if columns is None else
-                              list(dict.fromkeys(["flight_id", *columns])))
+            t = pq.read_table(
+                self.root / shard, columns=None if columns is None else list(dict.fromkeys(["flight_id", *columns]))
+            )
             arrays = _to_numpy(t)
             fid = arrays["flight_id"]
             cuts = np.flatnonzero(np.diff(fid)) + 1
@@ -107,7 +115,9 @@ class Dataset:
     def flight(self, flight_id: int, columns=None) -> pa.Table:
         """The rows of one flight, sorted by timestamp."""
         if flight_id not in self._shard_of:
-            raise DatasetError(f"{self.root}: no flight {flight_id} (flights {self.flight_ids[:3]}…{self.flight_ids[-1:]})")
+            raise DatasetError(
+                f"{self.root}: no flight {flight_id} (flights {self.flight_ids[:3]}…{self.flight_ids[-1:]})"
+            )
         path = self.root / self._shard_of[flight_id]
         return pq.read_table(path, columns=columns, filters=[("flight_id", "=", int(flight_id))])
 

@@ -35,7 +35,7 @@ class BatchSpool:
 
     def close(self):
         for arr in self.arrays.values():
-            arr._mmap.close()  # noqa: SLF001  (release the file before the folder is removed)
+            arr._mmap.close()
         self.arrays = {}
         for f in self.folder.glob("*.npy"):
             f.unlink()

@@ -19,8 +19,11 @@ log = logging.getLogger("rfodg_jax")
 
 
 def parse(argv):
-    ap = argparse.ArgumentParser(prog="rfodg-evaluate", description=__doc__.split("\n\n")[1],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="rfodg-evaluate",
+        description=__doc__.split("\n\n")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("dataset", help="a dataset folder written by rfodg-generate")
     ap.add_argument("--out", help="output folder (default: <dataset>/eval)")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a consistency check fails")
@@ -53,8 +56,10 @@ def run_and_report(dataset, cfg) -> int:
 
     agg = res["metrics"]["aggregate"]
     print("\n".join(summary_table(res["metrics"])))
-    print(f"evaluation written to {res['out']} (report.md, metrics.json): {agg['flights']} flights, "
-          f"{len(res['metrics']['checks']) - len(res['failed'])} of {len(res['metrics']['checks'])} checks pass")
+    print(
+        f"evaluation written to {res['out']} (report.md, metrics.json): {agg['flights']} flights, "
+        f"{len(res['metrics']['checks']) - len(res['failed'])} of {len(res['metrics']['checks'])} checks pass"
+    )
     if res["failed"]:
         for c in res["metrics"]["checks"]:
             if not c["passed"]:

@@ -30,7 +30,7 @@ class EvalConfig:
     sift_figures: int = 2
 
     @classmethod
-    def from_cfg(cls, c) -> "EvalConfig":
+    def from_cfg(cls, c) -> EvalConfig:
         c = OmegaConf.merge(OmegaConf.load(DEFAULTS_YAML), c if c is not None else {})
         known = set(OmegaConf.load(DEFAULTS_YAML))
         unknown = set(c) - known
@@ -46,13 +46,23 @@ class EvalConfig:
         ratio = read_number(s, "ratio", 0.75, "evaluate.sift")
         if ratio > 1:
             raise ConfigError(f"evaluate.sift.ratio must be in (0, 1], got {ratio}")
-        sift = SiftConfig(ratio=ratio, ransac_px=read_number(s, "ransac_px", 3.0, "evaluate.sift"),
-                          margin_m=read_number(s, "margin_m", 30.0, "evaluate.sift", positive=False),
-                          min_matches=max(4, count(s.min_matches, "sift.min_matches")))
-        return cls(out=None if c.out is None else str(c.out), strict=bool(c.strict),
-                   dem=None if c.dem is None else str(c.dem),
-                   kml_every_s=read_number(c, "kml_every_s", 1.0, "evaluate"),
-                   verify_checksums=bool(c.verify_checksums), progress=bool(c.progress),
-                   sift_frames_per_flight=count(s.frames_per_flight, "sift.frames_per_flight"), sift=sift,
-                   plots=bool(p.enabled), profile_plots=count(p.profiles, "plots.profiles"),
-                   path_plots=count(p.paths_3d, "plots.paths_3d"), sift_figures=count(p.sift_figures, "plots.sift_figures"))
+        sift = SiftConfig(
+            ratio=ratio,
+            ransac_px=read_number(s, "ransac_px", 3.0, "evaluate.sift"),
+            margin_m=read_number(s, "margin_m", 30.0, "evaluate.sift", positive=False),
+            min_matches=max(4, count(s.min_matches, "sift.min_matches")),
+        )
+        return cls(
+            out=None if c.out is None else str(c.out),
+            strict=bool(c.strict),
+            dem=None if c.dem is None else str(c.dem),
+            kml_every_s=read_number(c, "kml_every_s", 1.0, "evaluate"),
+            verify_checksums=bool(c.verify_checksums),
+            progress=bool(c.progress),
+            sift_frames_per_flight=count(s.frames_per_flight, "sift.frames_per_flight"),
+            sift=sift,
+            plots=bool(p.enabled),
+            profile_plots=count(p.profiles, "plots.profiles"),
+            path_plots=count(p.paths_3d, "plots.paths_3d"),
+            sift_figures=count(p.sift_figures, "plots.sift_figures"),
+        )

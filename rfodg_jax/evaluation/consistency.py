@@ -17,10 +17,10 @@ import math
 import numpy as np
 
 from rfodg_jax.dataset.columns import STAMPED_SENSORS
-from rfodg_jax.dataset.reader import named_rows, sample_rows
-from rfodg_jax.evaluation.geometry import cast
-from rfodg_jax.evaluation.elevation import lidar_rows
 from rfodg_jax.dataset.poses import mount, sensor_poses
+from rfodg_jax.dataset.reader import named_rows, sample_rows
+from rfodg_jax.evaluation.elevation import lidar_rows
+from rfodg_jax.evaluation.geometry import cast
 
 SENSOR_STAMPS = STAMPED_SENSORS  # the sensors whose rows carry a <sensor>_stamp column
 
@@ -51,7 +51,7 @@ class Moments:
         self.ss += float((x * x).sum())
         return self
 
-    def merge(self, o: "Moments"):
+    def merge(self, o: Moments):
         self.n, self.s, self.ss = self.n + o.n, self.s + o.s, self.ss + o.ss
         return self
 
@@ -134,10 +134,11 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
         m = np.stack([a[f"{meas}_{c}"][irows] for c in "xyz"], 1).astype(np.float64)
         g = np.stack([a[f"{truth}_{c}"][irows] for c in "xyz"], 1).astype(np.float64) @ R_imu
         res = m - g
-        p["imu"][name] = {"white": Moments().add(np.concatenate([_first_diff(res[:, j], irows, 1) for j in range(3)])
-                                                 / math.sqrt(2)),
-                          "bias": Moments().add(np.nanmean(res, axis=0) if len(res) else []),
-                          "duration_s": len(irows) / float(sens["imu"]["rate_hz"])}
+        p["imu"][name] = {
+            "white": Moments().add(np.concatenate([_first_diff(res[:, j], irows, 1) for j in range(3)]) / math.sqrt(2)),
+            "bias": Moments().add(np.nanmean(res, axis=0) if len(res) else []),
+            "duration_s": len(irows) / float(sens["imu"]["rate_hz"]),
+        }
     # --- GPS against the antenna's true position
     grows = sample_rows(a["gps_stamp"])
     grows = grows[alive[grows] & np.isfinite(a["latitude"][grows])]
@@ -146,16 +147,24 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
     res_h = np.stack([ex - ant[:, 0], ey - ant[:, 1]], 1)
     res_v = a["gps_altitude"][grows] - ant[:, 2]
     gap = int(round(rate / float(sens["gps"]["rate_hz"])))
-    p["gps"] = {"h": Moments().add(res_h), "v": Moments().add(res_v),
-                "h_white": Moments().add(np.concatenate([_first_diff(res_h[:, j], grows, gap) for j in range(2)]) / math.sqrt(2)),
-                "v_white": Moments().add(_first_diff(res_v, grows, gap) / math.sqrt(2)),
-                "duration_s": float(alive.sum()) / rate}
+    p["gps"] = {
+        "h": Moments().add(res_h),
+        "v": Moments().add(res_v),
+        "h_white": Moments().add(
+            np.concatenate([_first_diff(res_h[:, j], grows, gap) for j in range(2)]) / math.sqrt(2)
+        ),
+        "v_white": Moments().add(_first_diff(res_v, grows, gap) / math.sqrt(2)),
+        "duration_s": float(alive.sum()) / rate,
+    }
     # --- barometer
     brows = sample_rows(a["baro_stamp"])
     brows = brows[alive[brows] & np.isfinite(a["AMSL"][brows])]
     res_b = a["AMSL"][brows].astype(np.float64) - a["gt_amsl"][brows]
-    p["baro"] = {"white": Moments().add(_first_diff(res_b, brows, int(round(rate / float(sens["baro"]["rate_hz"]))))
-                                        / math.sqrt(2))}
+    p["baro"] = {
+        "white": Moments().add(
+            _first_diff(res_b, brows, int(round(rate / float(sens["baro"]["rate_hz"])))) / math.sqrt(2)
+        )
+    }
     # --- LiDAR against a ray cast on the world DEM from the true pose
     lid = sens["lidar"]
     lrows = lidar_rows(a)
@@ -165,27 +174,50 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
     in_range = np.isfinite(true_r) & (true_r >= float(lid["min_range_m"])) & (true_r <= float(lid["max_range_m"]))
     sig = float(lid["range_noise_sigma_m"]) if lid.get("noise", True) else 0.0
     margin = 4 * sig + 0.05  # near a limit the noise decides
-    clear = np.isfinite(true_r) & (true_r >= float(lid["min_range_m"]) + margin) & (true_r <= float(lid["max_range_m"]) - margin)
-    far = ~np.isfinite(true_r) | (true_r > float(lid["max_range_m"]) + margin) | (true_r < float(lid["min_range_m"]) - margin)
-    p["lidar"] = {"res": Moments().add((meas_r - true_r)[in_range & np.isfinite(meas_r)]),
-                  "missing_returns": int(np.sum(clear & ~np.isfinite(meas_r))),
-                  "phantom_returns": int(np.sum(far & np.isfinite(meas_r))), "samples": int(len(lrows))}
+    clear = (
+        np.isfinite(true_r)
+        & (true_r >= float(lid["min_range_m"]) + margin)
+        & (true_r <= float(lid["max_range_m"]) - margin)
+    )
+    far = (
+        ~np.isfinite(true_r)
+        | (true_r > float(lid["max_range_m"]) + margin)
+        | (true_r < float(lid["min_range_m"]) - margin)
+    )
+    p["lidar"] = {
+        "res": Moments().add((meas_r - true_r)[in_range & np.isfinite(meas_r)]),
+        "missing_returns": int(np.sum(clear & ~np.isfinite(meas_r))),
+        "phantom_returns": int(np.sum(far & np.isfinite(meas_r))),
+        "samples": len(lrows),
+    }
     return p
 
 
-def _sigma_check(name, m: Moments, expected: float, n_eff: float, floor: float, what: str, noise_on: bool,
-                 abs_tol: float) -> Check:
+def _sigma_check(
+    name, m: Moments, expected: float, n_eff: float, floor: float, what: str, noise_on: bool, abs_tol: float
+) -> Check:
     meas = m.rms
     if m.n == 0:
         return Check(name, True, None, expected, f"{what}: no samples to measure (skipped)")
     if not noise_on:
-        return Check(name, meas <= abs_tol, round(meas, 6), 0.0,
-                     f"{what}: noise is off, so the residual must vanish (≤ {abs_tol:g})")
+        return Check(
+            name,
+            meas <= abs_tol,
+            round(meas, 6),
+            0.0,
+            f"{what}: noise is off, so the residual must vanish (≤ {abs_tol:g})",
+        )
     tol = max(floor, 3.0 / math.sqrt(max(2.0 * n_eff, 1.0)))
     ok = abs(meas / expected - 1.0) <= tol if expected > 0 else meas <= abs_tol
-    return Check(name, bool(ok), round(meas, 6), expected,
-                 f"{what}: measured σ {meas:.4g} vs configured {expected:.4g} (ratio {meas / expected if expected else float('nan'):.3f}, "
-                 f"tolerance ±{tol:.0%} from {m.n} samples)")
+    return Check(
+        name,
+        bool(ok),
+        round(meas, 6),
+        expected,
+        f"{what}: measured σ {meas:.4g} vs configured {expected:.4g} (ratio "
+        f"{meas / expected if expected else float('nan'):.3f}, "
+        f"tolerance ±{tol:.0%} from {m.n} samples)",
+    )
 
 
 def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bool = True) -> list[Check]:
@@ -199,16 +231,32 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
     def problems(kind):
         return [(fid, msg) for fid, p in parts for k, msg in p["problems"] if k == kind]
 
-    for kind, label in (("timestamps", "timestamps start at 0 and step by 1/rows.rate_hz"),
-                        ("sensor_stamps", "sensor stamps monotonic, on their grid, never after their row"),
-                        ("camera_rows", "frames on camera rows, none after a crash")):
+    for kind, label in (
+        ("timestamps", "timestamps start at 0 and step by 1/rows.rate_hz"),
+        ("sensor_stamps", "sensor stamps monotonic, on their grid, never after their row"),
+        ("camera_rows", "frames on camera rows, none after a crash"),
+    ):
         pr = problems(kind)
-        out.append(Check(kind, not pr, len(pr), 0, label + ("" if not pr else
-                         ": " + "; ".join(f"flight {f}: {m}" for f, m in pr[:5]))))
+        out.append(
+            Check(
+                kind,
+                not pr,
+                len(pr),
+                0,
+                label + ("" if not pr else ": " + "; ".join(f"flight {f}: {m}" for f, m in pr[:5])),
+            )
+        )
     # row counts
     bad = [fid for fid, p in parts if flights.get(fid, {}).get("rows") not in (None, p["rows"])]
-    out.append(Check("row_counts", not bad, len(bad), 0, "rows per flight as the manifest lists them"
-                     + (f": flights {bad[:10]} differ" if bad else "")))
+    out.append(
+        Check(
+            "row_counts",
+            not bad,
+            len(bad),
+            0,
+            "rows per flight as the manifest lists them" + (f": flights {bad[:10]} differ" if bad else ""),
+        )
+    )
     # sensor rates from stamps
     for s in SENSOR_STAMPS:
         iv = [p["stamp_intervals"][s] for _, p in parts if s in p["stamp_intervals"] and p["stamp_intervals"][s].size]
@@ -216,54 +264,125 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
             continue
         med = float(np.median(np.concatenate(iv)))
         r = float(sens[s]["rate_hz"])
-        out.append(Check(f"rate_{s}", abs(med * r - 1.0) < 1e-6, round(1.0 / med, 6), r,
-                         f"{s} rate from its stamps: {1.0 / med:.6g} Hz vs configured {r:g} Hz"))
+        out.append(
+            Check(
+                f"rate_{s}",
+                abs(med * r - 1.0) < 1e-6,
+                round(1.0 / med, 6),
+                r,
+                f"{s} rate from its stamps: {1.0 / med:.6g} Hz vs configured {r:g} Hz",
+            )
+        )
     cam = sens.get("camera", {})
     fr = [np.diff(p["frame_rows"]) for _, p in parts if p.get("frame_rows") is not None and len(p["frame_rows"]) > 1]
     if fr and cam.get("every_n_rows"):
         med = float(np.median(np.concatenate(fr)))
         want = rate / int(cam["every_n_rows"])
-        out.append(Check("rate_camera", abs(rate / med - want) < 1e-9, rate / med, want,
-                         f"camera rate from image_name rows: {rate / med:.6g} Hz vs {want:g} Hz"))
+        out.append(
+            Check(
+                "rate_camera",
+                abs(rate / med - want) < 1e-9,
+                rate / med,
+                want,
+                f"camera rate from image_name rows: {rate / med:.6g} Hz vs {want:g} Hz",
+            )
+        )
     # frames on disk, and the manifest's frame counts
     missing, total = [], 0
     for _, p in parts:
         total += len(p["frames"])
         missing += [nm for nm in p["frames"] if not (root / nm).is_file()]
-    out.append(Check("frames_present", not missing, len(missing), 0,
-                     f"every image_name / depth_name names a file ({total} listed)"
-                     + (f": missing {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}" if missing else "")))
+    out.append(
+        Check(
+            "frames_present",
+            not missing,
+            len(missing),
+            0,
+            f"every image_name / depth_name names a file ({total} listed)"
+            + (f": missing {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}" if missing else ""),
+        )
+    )
     if cam.get("frames_rendered"):
-        bad = [fid for fid, p in parts if flights.get(fid, {}).get("frames") is not None
-               and len(p.get("frame_rows", [])) != flights[fid]["frames"]]
-        out.append(Check("frame_counts", not bad, len(bad), 0, "frames per flight as the manifest counts them"
-                         + (f": flights {bad[:10]} differ" if bad else "")))
+        bad = [
+            fid
+            for fid, p in parts
+            if flights.get(fid, {}).get("frames") is not None and len(p.get("frame_rows", [])) != flights[fid]["frames"]
+        ]
+        out.append(
+            Check(
+                "frame_counts",
+                not bad,
+                len(bad),
+                0,
+                "frames per flight as the manifest counts them" + (f": flights {bad[:10]} differ" if bad else ""),
+            )
+        )
     # velocity vs position
     vel = Moments()
     for _, p in parts:
         vel.merge(p["velocity"])
-    out.append(Check("velocity_vs_position", vel.n == 0 or vel.rms < 0.02, round(vel.rms, 6), "< 0.02 m/s RMS",
-                     f"vel_* against tx..tz differenced over 0.1 s: RMS difference {vel.rms:.4g} m/s ({vel.n} samples)"))
+    out.append(
+        Check(
+            "velocity_vs_position",
+            vel.n == 0 or vel.rms < 0.02,
+            round(vel.rms, 6),
+            "< 0.02 m/s RMS",
+            f"vel_* against tx..tz differenced over 0.1 s: RMS difference {vel.rms:.4g} m/s ({vel.n} samples)",
+        )
+    )
     # IMU
     imu = sens["imu"]
     on = bool(imu.get("noise", True))
     for name, sigma, turn_on, rw, unit, abs_tol in (
-            ("gyro", imu["gyro_noise_sigma_radps"], imu["gyro_bias_turn_on_sigma_radps"],
-             imu["gyro_bias_random_walk_radps_per_sqrt_s"], "rad/s", 1e-4),
-            ("accel", imu["accel_noise_sigma_mps2"], imu["accel_bias_turn_on_sigma_mps2"],
-             imu["accel_bias_random_walk_mps2_per_sqrt_s"], "m/s²", 1e-3)):
+        (
+            "gyro",
+            imu["gyro_noise_sigma_radps"],
+            imu["gyro_bias_turn_on_sigma_radps"],
+            imu["gyro_bias_random_walk_radps_per_sqrt_s"],
+            "rad/s",
+            1e-4,
+        ),
+        (
+            "accel",
+            imu["accel_noise_sigma_mps2"],
+            imu["accel_bias_turn_on_sigma_mps2"],
+            imu["accel_bias_random_walk_mps2_per_sqrt_s"],
+            "m/s²",
+            1e-3,
+        ),
+    ):
         white, bias = Moments(), Moments()
         dur = []
         for _, p in parts:
             white.merge(p["imu"][name]["white"])
             bias.merge(p["imu"][name]["bias"])
             dur.append(p["imu"][name]["duration_s"])
-        out.append(_sigma_check(f"imu_{name}_noise", white, sigma, white.n, 0.05,
-                                f"IMU {name} white noise ({unit}) against the physics truth", on, abs_tol))
+        out.append(
+            _sigma_check(
+                f"imu_{name}_noise",
+                white,
+                sigma,
+                white.n,
+                0.05,
+                f"IMU {name} white noise ({unit}) against the physics truth",
+                on,
+                abs_tol,
+            )
+        )
         T = float(np.mean(dur)) if dur else 0.0
-        exp_b = math.sqrt(turn_on ** 2 + rw ** 2 * T / 3.0)
-        out.append(_sigma_check(f"imu_{name}_bias", bias, exp_b, bias.n, 0.1,
-                                f"IMU {name} per-flight mean error ({unit}): turn-on bias and random walk", on, abs_tol))
+        exp_b = math.sqrt(turn_on**2 + rw**2 * T / 3.0)
+        out.append(
+            _sigma_check(
+                f"imu_{name}_bias",
+                bias,
+                exp_b,
+                bias.n,
+                0.1,
+                f"IMU {name} per-flight mean error ({unit}): turn-on bias and random walk",
+                on,
+                abs_tol,
+            )
+        )
     # GPS
     g = sens["gps"]
     on = bool(g.get("noise", True))
@@ -278,21 +397,56 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
         n_eff += 1.0 + p["gps"]["duration_s"] / (2.0 * tau)
     f = float(g.get("correlated_fraction", 0.0))
     rho = math.exp(-1.0 / (float(g["rate_hz"]) * tau))
-    for name, m, sigma, ne in (("gps_horizontal_noise", h, g["horizontal_sigma_m"], 2 * n_eff),
-                               ("gps_vertical_noise", v, g["vertical_sigma_m"], n_eff)):
-        out.append(_sigma_check(name, m, float(sigma), min(ne, m.n), 0.1, f"GPS {name.split('_')[1]} error (m), "
-                                "white and correlated parts together", on, 0.01))
-    for name, m, sigma in (("gps_horizontal_white", hw, g["horizontal_sigma_m"]), ("gps_vertical_white", vw, g["vertical_sigma_m"])):
+    for name, m, sigma, ne in (
+        ("gps_horizontal_noise", h, g["horizontal_sigma_m"], 2 * n_eff),
+        ("gps_vertical_noise", v, g["vertical_sigma_m"], n_eff),
+    ):
+        out.append(
+            _sigma_check(
+                name,
+                m,
+                float(sigma),
+                min(ne, m.n),
+                0.1,
+                f"GPS {name.split('_')[1]} error (m), white and correlated parts together",
+                on,
+                0.01,
+            )
+        )
+    for name, m, sigma in (
+        ("gps_horizontal_white", hw, g["horizontal_sigma_m"]),
+        ("gps_vertical_white", vw, g["vertical_sigma_m"]),
+    ):
         exp_w = float(sigma) * math.sqrt((1 - f) + f * (1 - rho))
-        out.append(_sigma_check(name, m, exp_w, m.n, 0.05, "GPS fix-to-fix noise (m): the white part and the "
-                                "correlated part's step", on, 0.01))
+        out.append(
+            _sigma_check(
+                name,
+                m,
+                exp_w,
+                m.n,
+                0.05,
+                "GPS fix-to-fix noise (m): the white part and the correlated part's step",
+                on,
+                0.01,
+            )
+        )
     # barometer
     b = sens["baro"]
     bw = Moments()
     for _, p in parts:
         bw.merge(p["baro"]["white"])
-    out.append(_sigma_check("baro_noise", bw, float(b["altitude_noise_sigma_m"]), bw.n, 0.05,
-                            "barometric altitude white noise (m) against gt_amsl", bool(b.get("noise", True)), 0.01))
+    out.append(
+        _sigma_check(
+            "baro_noise",
+            bw,
+            float(b["altitude_noise_sigma_m"]),
+            bw.n,
+            0.05,
+            "barometric altitude white noise (m) against gt_amsl",
+            bool(b.get("noise", True)),
+            0.01,
+        )
+    )
     # LiDAR
     lid = sens["lidar"]
     lr = Moments()
@@ -302,13 +456,29 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
         miss += p["lidar"]["missing_returns"]
         phantom += p["lidar"]["phantom_returns"]
         samples += p["lidar"]["samples"]
-    out.append(_sigma_check("lidar_noise", lr, float(lid["range_noise_sigma_m"]), lr.n, 0.1,
-                            "LiDAR range error (m) against a ray cast on region/dem.tif from the true pose",
-                            bool(lid.get("noise", True)), 0.005))
+    out.append(
+        _sigma_check(
+            "lidar_noise",
+            lr,
+            float(lid["range_noise_sigma_m"]),
+            lr.n,
+            0.1,
+            "LiDAR range error (m) against a ray cast on region/dem.tif from the true pose",
+            bool(lid.get("noise", True)),
+            0.005,
+        )
+    )
     dropout = float((lid.get("dropout") or {}).get("rate_per_s", 0.0)) > 0
-    out.append(Check("lidar_returns", phantom == 0 and (dropout or miss == 0), {"missing": miss, "phantom": phantom},
-                     0, f"a LiDAR return exactly where the terrain is within range ({samples} samples; "
-                     f"{miss} missing{' — dropouts are on' if dropout else ''}, {phantom} beyond the limits)"))
+    out.append(
+        Check(
+            "lidar_returns",
+            phantom == 0 and (dropout or miss == 0),
+            {"missing": miss, "phantom": phantom},
+            0,
+            f"a LiDAR return exactly where the terrain is within range ({samples} samples; "
+            f"{miss} missing{' — dropouts are on' if dropout else ''}, {phantom} beyond the limits)",
+        )
+    )
     if verify_checksums:
         bad = []
         for s in manifest.get("shards", []):
@@ -318,6 +488,13 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
                     hsh.update(block)
             if hsh.hexdigest() != s.get("sha256"):
                 bad.append(s["path"])
-        out.append(Check("shard_checksums", not bad, len(bad), 0, "every shard's sha256 as the manifest records it"
-                         + (f": {', '.join(bad[:5])} differ" if bad else "")))
+        out.append(
+            Check(
+                "shard_checksums",
+                not bad,
+                len(bad),
+                0,
+                "every shard's sha256 as the manifest records it" + (f": {', '.join(bad[:5])} differ" if bad else ""),
+            )
+        )
     return out

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rfodg_jax.dataset.reader import sample_rows
 from rfodg_jax.dataset.poses import sensor_poses
+from rfodg_jax.dataset.reader import sample_rows
 from rfodg_jax.evaluation.raster import sample_bilinear
 
 
@@ -26,10 +26,24 @@ def error_stats(estimate_m: np.ndarray, dem_m: np.ndarray) -> dict:
     ok = np.isfinite(e)
     e, ref = e[ok], np.asarray(dem_m, np.float64)[ok]
     if e.size == 0:
-        return {"n": 0, "rmse_m": None, "mae_m": None, "mape_pct": None, "bias_m": None, "std_m": None, "max_abs_m": None}
-    return {"n": int(e.size), "rmse_m": float(np.sqrt(np.mean(e ** 2))), "mae_m": float(np.mean(np.abs(e))),
-            "mape_pct": float(100.0 * np.mean(np.abs(e) / np.abs(ref))), "bias_m": float(np.mean(e)),
-            "std_m": float(np.std(e)), "max_abs_m": float(np.max(np.abs(e)))}
+        return {
+            "n": 0,
+            "rmse_m": None,
+            "mae_m": None,
+            "mape_pct": None,
+            "bias_m": None,
+            "std_m": None,
+            "max_abs_m": None,
+        }
+    return {
+        "n": int(e.size),
+        "rmse_m": float(np.sqrt(np.mean(e**2))),
+        "mae_m": float(np.mean(np.abs(e))),
+        "mape_pct": float(100.0 * np.mean(np.abs(e) / np.abs(ref))),
+        "bias_m": float(np.mean(e)),
+        "std_m": float(np.std(e)),
+        "max_abs_m": float(np.max(np.abs(e))),
+    }
 
 
 def lidar_rows(a: dict) -> np.ndarray:
@@ -58,18 +72,23 @@ def profiles(a: dict, manifest: dict, world_frame, dem_path, dem_in_world: bool 
         dem = sample_bilinear(dem_path, np.r_[x, a["tx"][rows]], np.r_[y, a["ty"][rows]])
     else:
         lon, lat = world_frame.to_wgs84(x, y)
-        dem = sample_bilinear(dem_path, np.r_[lon, a["gt_longitude"][rows]], np.r_[lat, a["gt_latitude"][rows]],
-                              crs="EPSG:4326")
+        dem = sample_bilinear(
+            dem_path, np.r_[lon, a["gt_longitude"][rows]], np.r_[lat, a["gt_latitude"][rows]], crs="EPSG:4326"
+        )
     dem_hit, dem_under = dem[:n], dem[n:]
     dem_hit = np.where(hit, dem_hit, np.nan)
     track = np.stack([a["tx"][rows], a["ty"][rows]], axis=1).astype(np.float64)
     dist_km = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(track, axis=0), axis=1))] / 1000.0
     truth = a["terrain_elevation"][rows].astype(np.float64)
     return {
-        "t_s": a["timestamp"][rows], "distance_km": dist_km,
-        "measured_m": np.where(hit, z_meas, np.nan), "dem_at_hit_m": dem_hit,
-        "truth_m": truth, "dem_under_m": dem_under,
-        "returns": int(hit.sum()), "samples": int(len(rows)),
+        "t_s": a["timestamp"][rows],
+        "distance_km": dist_km,
+        "measured_m": np.where(hit, z_meas, np.nan),
+        "dem_at_hit_m": dem_hit,
+        "truth_m": truth,
+        "dem_under_m": dem_under,
+        "returns": int(hit.sum()),
+        "samples": len(rows),
     }
 
 
@@ -81,7 +100,8 @@ def flight_metrics(p: dict) -> dict:
         "distance_km": float(p["distance_km"][-1]) if len(p["distance_km"]) else 0.0,
         "elevation_min_m": float(finite.min()) if finite.size else None,
         "elevation_max_m": float(finite.max()) if finite.size else None,
-        "lidar_returns": p["returns"], "lidar_samples": p["samples"],
+        "lidar_returns": p["returns"],
+        "lidar_samples": p["samples"],
         "measured": error_stats(p["measured_m"], p["dem_at_hit_m"]),
         "truth": error_stats(p["truth_m"], p["dem_under_m"]),
         "dem_samples_off_raster": int(np.sum(~np.isfinite(dem))),

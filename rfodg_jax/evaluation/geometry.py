@@ -23,13 +23,15 @@ def world_heightfield(dem_tif) -> Heightfield:
     return make_heightfield(z[::-1], t.c + res_x / 2, t.f - res_y * (z.shape[0] - 0.5), res_x, res_y)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _caster(n_steps: int):
     one = functools.partial(ray_cast, n_steps=n_steps, n_refine=24)
     return jax.jit(jax.vmap(lambda hf, o, d, t_max: one(hf, o, d, 0.0, t_max)[0], in_axes=(None, 0, 0, None)))
 
 
-def cast(hf: Heightfield, origins_m: np.ndarray, directions: np.ndarray, t_max: float, n_steps: int = 256) -> np.ndarray:
+def cast(
+    hf: Heightfield, origins_m: np.ndarray, directions: np.ndarray, t_max: float, n_steps: int = 256
+) -> np.ndarray:
     """Ray parameter t of the first terrain hit of origin + t·direction, t in [0, t_max] (NaN: no
     hit). Batches are padded to powers of two so a whole evaluation compiles a few shapes."""
     n = len(origins_m)

@@ -41,7 +41,7 @@ class MapImage:
     height: int
 
     @classmethod
-    def open(cls, path) -> "MapImage":
+    def open(cls, path) -> MapImage:
         with rasterio.open(Path(path)) as ds:
             t = ds.transform
             w, h = ds.width, ds.height
@@ -84,7 +84,9 @@ def footprint(hf, K, D, size, o_w, R_wo, t_max_m: float = 5000.0):
     return o_w + t[:, None] * d_w, float(t[0])
 
 
-def register(frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = SiftConfig(), keep_matches=False) -> dict:
+def register(
+    frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = SiftConfig(), keep_matches=False
+) -> dict:
     """Register one frame (H, W, 3 uint8) taken from camera centre o_w (world m) with rotation
     R_wo (world ← optical). Returns the numbers of keypoints, matches and inliers, precision,
     the true and estimated geolocation of the principal point and their difference (m)."""
@@ -92,8 +94,19 @@ def register(frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = 
     K = np.asarray(K, np.float64).reshape(3, 3)
     D = np.asarray(D, np.float64)
     pts, depth = footprint(hf, K, D, (w, h), np.asarray(o_w, np.float64), np.asarray(R_wo, np.float64))
-    out = {"registered": False, "truth_xy_m": None, "estimate_xy_m": None, "error_xy_m": None, "keypoints_frame": 0,
-           "keypoints_map": 0, "matches": 0, "inliers": 0, "precision": None, "gsd_m": None, "reason": None}
+    out = {
+        "registered": False,
+        "truth_xy_m": None,
+        "estimate_xy_m": None,
+        "error_xy_m": None,
+        "keypoints_frame": 0,
+        "keypoints_map": 0,
+        "matches": 0,
+        "inliers": 0,
+        "precision": None,
+        "gsd_m": None,
+        "reason": None,
+    }
     if not np.isfinite(depth):
         return {**out, "reason": "the principal ray does not meet the terrain"}
     truth = pts[0, :2]
@@ -114,11 +127,15 @@ def register(frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = 
     if c1 <= c0 or r1 <= r0:
         return {**out, "reason": "the footprint lies outside the orthophoto"}
     if c1 - c0 < 8 or r1 - r0 < 8:
-        return {**out, "reason": f"the orthophoto is too coarse for the frame ({ortho.res_m:.1f} m/px map, "
-                                 f"{gsd:.2f} m/px frame: a {c1 - c0}×{r1 - r0} px crop)"}
+        return {
+            **out,
+            "reason": f"the orthophoto is too coarse for the frame ({ortho.res_m:.1f} m/px map, "
+            f"{gsd:.2f} m/px frame: a {c1 - c0}×{r1 - r0} px crop)",
+        }
     s = ortho.res_m / gsd
-    crop = cv2.resize(ortho.crop(r0, r1, c0, c1), None, fx=s, fy=s,
-                      interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA)
+    crop = cv2.resize(
+        ortho.crop(r0, r1, c0, c1), None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA
+    )
     sift = cv2.SIFT_create()
     g1 = cv2.cvtColor(np.ascontiguousarray(frame_rgb), cv2.COLOR_RGB2GRAY)
     g2 = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
@@ -127,7 +144,9 @@ def register(frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = 
     out.update(keypoints_frame=len(k1), keypoints_map=len(k2))
     if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
         return {**out, "reason": "too few keypoints"}
-    good = [m[0] for m in cv2.BFMatcher().knnMatch(d1, d2, k=2) if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance]
+    good = [
+        m[0] for m in cv2.BFMatcher().knnMatch(d1, d2, k=2) if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance
+    ]
     out["matches"] = len(good)
     if len(good) < max(4, cfg.min_matches):
         return {**out, "reason": f"too few ratio-test matches ({len(good)} < {max(4, cfg.min_matches)})"}
@@ -142,9 +161,13 @@ def register(frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = 
     c = Hm @ np.array([K[0, 2], K[1, 2], 1.0])
     col, row = (c[:2] / c[2] + 0.5) / s - 0.5  # resized-crop pixel → crop pixel (cv2.resize maps centres)
     est = np.array([ortho.x_left_m + (c0 + col + 0.5) * ortho.res_m, ortho.y_top_m - (r0 + row + 0.5) * ortho.res_m])
-    out.update(registered=True, estimate_xy_m=[float(est[0]), float(est[1])],
-               error_xy_m=[float(est[0] - truth[0]), float(est[1] - truth[1])], inliers=inl,
-               precision=inl / len(good))
+    out.update(
+        registered=True,
+        estimate_xy_m=[float(est[0]), float(est[1])],
+        error_xy_m=[float(est[0] - truth[0]), float(est[1] - truth[1])],
+        inliers=inl,
+        precision=inl / len(good),
+    )
     if keep_matches:
         out["_draw"] = (frame_rgb, k1, crop, k2, [m for m, k in zip(good, mask.ravel()) if k])
     return out
@@ -153,5 +176,14 @@ def register(frame_rgb, K, D, o_w, R_wo, hf, ortho: MapImage, cfg: SiftConfig = 
 def match_figure_image(draw) -> np.ndarray:
     """RGB image of a registration's inlier correspondences (frame left, map crop right)."""
     frame, k1, crop, k2, inliers = draw
-    return cv2.drawMatches(frame, k1, crop, k2, inliers, None, matchColor=(255, 220, 0), singlePointColor=None,
-                           flags=cv2.DrawMatchesFlags_NOT_DRAW_SINGLE_POINTS)
+    return cv2.drawMatches(
+        frame,
+        k1,
+        crop,
+        k2,
+        inliers,
+        None,
+        matchColor=(255, 220, 0),
+        singlePointColor=None,
+        flags=cv2.DrawMatchesFlags_NOT_DRAW_SINGLE_POINTS,
+    )

@@ -30,7 +30,7 @@ def overview(path, ortho_tif, tracks: dict, title: str) -> str:
     fig = Figure(figsize=(10, 10 * (b.top - b.bottom) / (b.right - b.left) + 1.0))
     ax = fig.add_subplot()
     ax.imshow(rgb, extent=(b.left, b.right, b.bottom, b.top), origin="upper")
-    for fid, (x, y, crashed) in tracks.items():
+    for x, y, crashed in tracks.values():
         ax.plot(x, y, lw=0.9, color="red" if crashed else None, alpha=0.9)
         ax.plot(x[:1], y[:1], "o", ms=2.5, color="white")
     ax.set_xlabel("world x (east), m")
@@ -46,10 +46,16 @@ def elevation_profile(path, fid: int, prof: dict, m: dict) -> str:
     d = prof["distance_km"]
     ax.plot(d, prof["dem_under_m"], color="k", lw=1.6, label="source DEM under the vehicle")
     ax.plot(d, prof["dem_at_hit_m"], color="grey", lw=1.0, ls=":", label="source DEM at the LiDAR's terrain point")
-    ax.plot(d, prof["measured_m"], color="tab:orange", lw=0.9,
-            label=f"AMSL − LiDAR (attitude-corrected), RMSE {_f(m['measured']['rmse_m'])} m")
-    ax.plot(d, prof["truth_m"], color="tab:blue", lw=0.9, ls="--",
-            label=f"gt_amsl − AGL, RMSE {_f(m['truth']['rmse_m'])} m")
+    ax.plot(
+        d,
+        prof["measured_m"],
+        color="tab:orange",
+        lw=0.9,
+        label=f"AMSL − LiDAR (attitude-corrected), RMSE {_f(m['measured']['rmse_m'])} m",
+    )
+    ax.plot(
+        d, prof["truth_m"], color="tab:blue", lw=0.9, ls="--", label=f"gt_amsl − AGL, RMSE {_f(m['truth']['rmse_m'])} m"
+    )
     ax.set_xlabel("distance along the flight, km")
     ax.set_ylabel("elevation, m AMSL")
     ax.set_title(f"flight {fid}: elevation profile")
@@ -106,9 +112,11 @@ def sift_figure(path, fid: int, reg: dict, draw) -> str:
     ax.imshow(img)
     ax.set_axis_off()
     e = reg["error_xy_m"]
-    ax.set_title(f"flight {fid}, {reg['image_name'].split('/')[-1]}: {reg['inliers']} inliers of {reg['matches']} "
-                 f"matches (precision {reg['precision']:.2f}), geolocation error ({e[0]:+.2f}, {e[1]:+.2f}) m",
-                 fontsize=9)
+    ax.set_title(
+        f"flight {fid}, {reg['image_name'].split('/')[-1]}: {reg['inliers']} inliers of {reg['matches']} "
+        f"matches (precision {reg['precision']:.2f}), geolocation error ({e[0]:+.2f}, {e[1]:+.2f}) m",
+        fontsize=9,
+    )
     return _save(fig, Path(path))
 
 
@@ -117,17 +125,28 @@ def _f(v):
 
 
 def write_all(out: Path, ds, metrics: dict, tracks, profiles, paths, draws) -> dict:
-    figs = {"overview": overview(out / "overview.png", ds.root / ds.manifest["region"]["ortho"], tracks,
-                                 f"{ds.root.name}: {len(tracks)} flights"
-                                 + (" (shaded relief)" if ds.manifest["region"].get("ortho_is_shaded_relief") else ""))}
+    figs = {
+        "overview": overview(
+            out / "overview.png",
+            ds.root / ds.manifest["region"]["ortho"],
+            tracks,
+            f"{ds.root.name}: {len(tracks)} flights"
+            + (" (shaded relief)" if ds.manifest["region"].get("ortho_is_shaded_relief") else ""),
+        )
+    }
     by_id = {f["flight_id"]: f for f in metrics["flights"]}
-    figs["profiles"] = [f"profiles/{elevation_profile(_mk(out / 'profiles') / f'flight_{fid:06d}.png', fid, p, by_id[fid]['elevation'])}"
-                        for fid, p in sorted(profiles.items())]
+    prof_dir = _mk(out / "profiles") if profiles else None
+    figs["profiles"] = [
+        "profiles/" + elevation_profile(prof_dir / f"flight_{fid:06d}.png", fid, p, by_id[fid]["elevation"])
+        for fid, p in sorted(profiles.items())
+    ]
     if paths:
         figs["paths_3d"] = paths_3d(out / "paths_3d.png", paths)
     figs["rmse_bars"] = rmse_bars(out / "elevation_rmse.png", metrics["flights"], metrics["paper"]["elevation_rmse_m"])
-    figs["sift"] = [f"sift/{sift_figure(_mk(out / 'sift') / f'flight_{fid:06d}_{k}.png', fid, reg, d)}"
-                    for k, (fid, reg, d) in enumerate(draws)]
+    figs["sift"] = [
+        f"sift/{sift_figure(_mk(out / 'sift') / f'flight_{fid:06d}_{k}.png', fid, reg, d)}"
+        for k, (fid, reg, d) in enumerate(draws)
+    ]
     return figs
 
 

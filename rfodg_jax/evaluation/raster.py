@@ -43,8 +43,14 @@ def sample_bilinear(path, x, y, crs=None, band: int = 1) -> np.ndarray:
         inv = ~ds.transform
         col, row = inv * (x, y)
         col, row = np.asarray(col) - 0.5, np.asarray(row) - 0.5  # pixel-centre coordinates
-        ok = np.isfinite(col) & np.isfinite(row) & (col >= -0.5) & (row >= -0.5) & (col <= ds.width - 0.5) & \
-            (row <= ds.height - 0.5)
+        ok = (
+            np.isfinite(col)
+            & np.isfinite(row)
+            & (col >= -0.5)
+            & (row >= -0.5)
+            & (col <= ds.width - 0.5)
+            & (row <= ds.height - 0.5)
+        )
         if not ok.any():
             return out
         c0 = int(max(0, np.floor(col[ok].min()) - 1))

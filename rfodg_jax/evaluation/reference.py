@@ -25,7 +25,7 @@ class PlanError(ValueError):
     pass
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _positions():
     return jax.jit(jax.vmap(position, in_axes=(None, 0)))
 
@@ -35,21 +35,32 @@ def reference_positions(manifest: dict, flight: dict, t_s: np.ndarray) -> np.nda
     kind = flight.get("type")
     t_s = np.asarray(t_s, np.float64)
     if kind in KIND_IDS:
-        traj = Parametric(kind=jnp.int32(KIND_IDS[kind]), center_m=jnp.asarray(flight["center"], jnp.float32),
-                          normal=jnp.asarray(flight["normal"], jnp.float32), v1=jnp.asarray(flight["v1"], jnp.float32),
-                          v2=jnp.asarray(flight["v2"], jnp.float32), radius_m=jnp.float32(flight["radius"]),
-                          omega_radps=jnp.float32(flight["omega"]))
+        traj = Parametric(
+            kind=jnp.int32(KIND_IDS[kind]),
+            center_m=jnp.asarray(flight["center"], jnp.float32),
+            normal=jnp.asarray(flight["normal"], jnp.float32),
+            v1=jnp.asarray(flight["v1"], jnp.float32),
+            v2=jnp.asarray(flight["v2"], jnp.float32),
+            radius_m=jnp.float32(flight["radius"]),
+            omega_radps=jnp.float32(flight["omega"]),
+        )
         # the job evaluates the reference at float32 row times, as here
         return np.asarray(_positions()(traj, jnp.asarray(t_s, jnp.float32)), np.float64)
     if kind == "mission":
         mc = (manifest.get("config") or {}).get("mission") or {}
         try:
-            p = mpath.build_path(flight["waypoints_world"], flight["holds_s"], flight["speeds_mps"],
-                                 float(mc.get("max_speed_mps", 12.0)), float(mc.get("max_accel_mps2", 4.0)),
-                                 float(mc.get("stop_s", 2.0)))
+            p = mpath.build_path(
+                flight["waypoints_world"],
+                flight["holds_s"],
+                flight["speeds_mps"],
+                float(mc.get("max_speed_mps", 12.0)),
+                float(mc.get("max_accel_mps2", 4.0)),
+                float(mc.get("stop_s", 2.0)),
+            )
         except (KeyError, ValueError) as e:
-            raise PlanError(f"flight {flight.get('flight_id')}: its mission record cannot rebuild the "
-                                 f"reference ({e})") from None
+            raise PlanError(
+                f"flight {flight.get('flight_id')}: its mission record cannot rebuild the reference ({e})"
+            ) from None
         # the same float32 JAX path the job flew (WaypointPath), not SciPy's float64 PPoly
         wp = jax.tree_util.tree_map(lambda v: jnp.asarray(v[0]), stack_paths([p]))
         return np.asarray(_positions()(wp, jnp.asarray(t_s, jnp.float32)), np.float64)
@@ -89,12 +100,25 @@ def alignment(manifest: dict, flight: dict, a: dict) -> dict:
     t = a["timestamp"]
     track = np.stack([a["tx"], a["ty"], a["tz"]], axis=1).astype(np.float64)
     ref = reference_positions(manifest, flight, t)
-    out = {"rows_compared": int(ok.sum()), "path_length_km": path_length_m(track[ok]) / 1000.0,
-           "horizontal_length_km": path_length_m(track[ok, :2]) / 1000.0}
+    out = {
+        "rows_compared": int(ok.sum()),
+        "path_length_km": path_length_m(track[ok]) / 1000.0,
+        "horizontal_length_km": path_length_m(track[ok, :2]) / 1000.0,
+    }
     if not ok.any():
-        return {**out, "cross_track_rms_m": None, "cross_track_max_m": None, "tracking_rms_m": None,
-                "tracking_max_m": None}
+        return {
+            **out,
+            "cross_track_rms_m": None,
+            "cross_track_max_m": None,
+            "tracking_rms_m": None,
+            "tracking_max_m": None,
+        }
     xt = cross_track_m(track[ok], ref)
     err = np.linalg.norm(track[ok] - ref[ok], axis=1)
-    return {**out, "cross_track_rms_m": float(np.sqrt(np.mean(xt ** 2))), "cross_track_max_m": float(xt.max()),
-            "tracking_rms_m": float(np.sqrt(np.mean(err ** 2))), "tracking_max_m": float(err.max())}
+    return {
+        **out,
+        "cross_track_rms_m": float(np.sqrt(np.mean(xt**2))),
+        "cross_track_max_m": float(xt.max()),
+        "tracking_rms_m": float(np.sqrt(np.mean(err**2))),
+        "tracking_max_m": float(err.max()),
+    }

@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from rfodg_jax.dataset.atomic import write_json_atomic
+from rfodg_jax.dataset.manifest import engine_info
+from rfodg_jax.dataset.poses import sensor_poses
 from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
 from rfodg_jax.evaluation import consistency, elevation, image_to_map, reference
 from rfodg_jax.evaluation.config import EvalConfig
@@ -20,10 +23,6 @@ from rfodg_jax.evaluation.geometry import world_heightfield
 from rfodg_jax.evaluation.raster import RasterError
 from rfodg_jax.export.kml import kml_name, track_kml, write_kml
 from rfodg_jax.terrain.world_frame import WorldFrame
-from rfodg_jax.dataset.poses import sensor_poses
-from rfodg_jax.dataset.manifest import engine_info
-from rfodg_jax.dataset.atomic import write_json_atomic
-
 
 # The paper's reported ranges (OS-RFODG, Tables 5 and 6), for the side-by-side tables.
 PAPER = {"elevation_rmse_m": [13.59, 19.50], "sift_precision": [0.70, 0.90], "sift_rmse_max_m": 1.34}
@@ -40,8 +39,14 @@ def _dem_for(ds: Dataset, cfg: EvalConfig):
     if src and Path(src).is_file():
         return Path(src), False, f"{src} (the source DEM, sampled with rasterio)"
     world = ds.root / ds.manifest["region"]["dem"]
-    return world, True, (f"{world} — the source DEM {src} is not on this machine, so the check uses the dataset's "
-                            "own world-frame DEM and tests only the sensors, not the reprojection")
+    return (
+        world,
+        True,
+        (
+            f"{world} — the source DEM {src} is not on this machine, so the check uses the dataset's "
+            "own world-frame DEM and tests only the sensors, not the reprojection"
+        ),
+    )
 
 
 def _frame_rows(a, k: int) -> np.ndarray:
@@ -65,9 +70,15 @@ def _register_frames(pool, ds, a, rows, man, hf, ortho, cfg, keep):
         try:
             frame = ds.image(name)
         except DatasetError:  # reported by the frames_present check, which names the file
-            return {"registered": False, "reason": "frame file missing", "image_name": name, "t_s": float(a["timestamp"][r])}
-        res = image_to_map.register(frame, ci["K"], ci["D"], origins[j], R_wo[j], hf, ortho, cfg.sift,
-                                    keep_matches=keep)
+            return {
+                "registered": False,
+                "reason": "frame file missing",
+                "image_name": name,
+                "t_s": float(a["timestamp"][r]),
+            }
+        res = image_to_map.register(
+            frame, ci["K"], ci["D"], origins[j], R_wo[j], hf, ortho, cfg.sift, keep_matches=keep
+        )
         return {**res, "image_name": name, "t_s": float(a["timestamp"][r])}
 
     return [pool.submit(one, j, r) for j, r in enumerate(rows)]
@@ -77,8 +88,13 @@ def _agg(values):
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], np.float64)
     if v.size == 0:
         return None
-    return {"mean": float(v.mean()), "median": float(np.median(v)), "min": float(v.min()), "max": float(v.max()),
-            "n": int(v.size)}
+    return {
+        "mean": float(v.mean()),
+        "median": float(np.median(v)),
+        "min": float(v.min()),
+        "max": float(v.max()),
+        "n": int(v.size),
+    }
 
 
 def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
@@ -109,8 +125,8 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
         ortho = image_to_map.MapImage.open(ortho_tif)
     records = {f["flight_id"]: f for f in man["flights"]}
     ids = ds.flight_ids
-    profile_ids = set(ids[:cfg.profile_plots]) if cfg.plots else set()
-    path_ids = set(ids[:cfg.path_plots]) if cfg.plots else set()
+    profile_ids = set(ids[: cfg.profile_plots]) if cfg.plots else set()
+    path_ids = set(ids[: cfg.path_plots]) if cfg.plots else set()
 
     flights, parts, profiles, paths, overview, draws = [], [], {}, {}, {}, []
     bar = tqdm(total=len(ids), unit="flight", desc="evaluate", disable=not cfg.progress, dynamic_ncols=True)
@@ -123,14 +139,17 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
             futures = []
             if sift_on:  # frames register in the pool while this thread does the rest of the flight
                 keep = len(draws) < cfg.sift_figures and cfg.plots
-                futures = _register_frames(pool, ds, a, _frame_rows(a, cfg.sift_frames_per_flight), man, hf, ortho,
-                                           cfg, keep)
+                futures = _register_frames(
+                    pool, ds, a, _frame_rows(a, cfg.sift_frames_per_flight), man, hf, ortho, cfg, keep
+                )
             try:
                 al = reference.alignment(man, rec, a)
             except reference.PlanError as e:
                 raise DatasetError(f"{ds.root}: {e}") from None
-            write_kml(track_kml(f"{ds.root.name} flight {fid}", a, ds.row_rate_hz, cfg.kml_every_s),
-                      out / "kml" / kml_name(fid))
+            write_kml(
+                track_kml(f"{ds.root.name} flight {fid}", a, ds.row_rate_hz, cfg.kml_every_s),
+                out / "kml" / kml_name(fid),
+            )
             try:
                 prof = elevation.profiles(a, man, frame, dem_path, dem_in_world)
             except RasterError as e:
@@ -143,22 +162,34 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
                 if d is not None and len(draws) < cfg.sift_figures:
                     draws.append((fid, r, d))
             ok, rx, ry = _registered(regs)
-            flights.append({
-                "flight_id": fid, "type": rec.get("type"), "crashed": bool(rec.get("crashed")),
-                "kml": f"kml/{kml_name(fid)}", "alignment": al, "elevation": el,
-                "image_to_map": {
-                    "frames": len(regs), "registered": len(ok),
-                    "precision": float(np.mean([r["precision"] for r in ok])) if ok else None,
-                    "rmse_x_m": rx, "rmse_y_m": ry, "frames_detail": regs},
-            })
+            flights.append(
+                {
+                    "flight_id": fid,
+                    "type": rec.get("type"),
+                    "crashed": bool(rec.get("crashed")),
+                    "kml": f"kml/{kml_name(fid)}",
+                    "alignment": al,
+                    "elevation": el,
+                    "image_to_map": {
+                        "frames": len(regs),
+                        "registered": len(ok),
+                        "precision": float(np.mean([r["precision"] for r in ok])) if ok else None,
+                        "rmse_x_m": rx,
+                        "rmse_y_m": ry,
+                        "frames_detail": regs,
+                    },
+                }
+            )
             stride = max(1, len(a["tx"]) // 2000)
             overview[fid] = (a["tx"][::stride].copy(), a["ty"][::stride].copy(), bool(rec.get("crashed")))
             if fid in profile_ids:
                 profiles[fid] = prof
             if fid in path_ids:
                 t = a["timestamp"][::stride]
-                paths[fid] = (np.stack([a["tx"][::stride], a["ty"][::stride], a["tz"][::stride]], 1),
-                              reference.reference_positions(man, rec, t))
+                paths[fid] = (
+                    np.stack([a["tx"][::stride], a["ty"][::stride], a["tz"][::stride]], 1),
+                    reference.reference_positions(man, rec, t),
+                )
             bar.update(1)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
@@ -169,15 +200,28 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
     all_regs = [r for f in flights for r in f["image_to_map"]["frames_detail"]]
     ok, rx, ry = _registered(all_regs)
     metrics = {
-        "dataset": str(ds.root), "evaluated_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "evaluator": engine_info(), "dataset_engine": man.get("engine"), "fingerprint": man.get("fingerprint"),
-        "settings": {"dem": str(dem_path), "dem_note": dem_note, "sift_frames_per_flight": cfg.sift_frames_per_flight,
-                     "sift": {"ratio": cfg.sift.ratio, "ransac_px": cfg.sift.ransac_px, "margin_m": cfg.sift.margin_m,
-                              "min_matches": cfg.sift.min_matches}, "kml_every_s": cfg.kml_every_s,
-                     "orthophoto_is_shaded_relief": bool(man["region"].get("ortho_is_shaded_relief"))},
+        "dataset": str(ds.root),
+        "evaluated_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "evaluator": engine_info(),
+        "dataset_engine": man.get("engine"),
+        "fingerprint": man.get("fingerprint"),
+        "settings": {
+            "dem": str(dem_path),
+            "dem_note": dem_note,
+            "sift_frames_per_flight": cfg.sift_frames_per_flight,
+            "sift": {
+                "ratio": cfg.sift.ratio,
+                "ransac_px": cfg.sift.ransac_px,
+                "margin_m": cfg.sift.margin_m,
+                "min_matches": cfg.sift.min_matches,
+            },
+            "kml_every_s": cfg.kml_every_s,
+            "orthophoto_is_shaded_relief": bool(man["region"].get("ortho_is_shaded_relief")),
+        },
         "paper": PAPER,
         "aggregate": {
-            "flights": len(flights), "crashed_flights": int(sum(f["crashed"] for f in flights)),
+            "flights": len(flights),
+            "crashed_flights": int(sum(f["crashed"] for f in flights)),
             "distance_km": _agg([f["elevation"]["distance_km"] for f in flights]),
             "cross_track_rms_m": _agg([f["alignment"]["cross_track_rms_m"] for f in flights]),
             "cross_track_max_m": _agg([f["alignment"]["cross_track_max_m"] for f in flights]),
@@ -187,11 +231,16 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
             "elevation_measured_mape_pct": _agg([f["elevation"]["measured"]["mape_pct"] for f in flights]),
             "elevation_truth_rmse_m": _agg([f["elevation"]["truth"]["rmse_m"] for f in flights]),
             "image_to_map": {
-                "frames": len(all_regs), "registered": len(ok),
+                "frames": len(all_regs),
+                "registered": len(ok),
                 "registration_rate": len(ok) / len(all_regs) if all_regs else None,
                 "precision": _agg([r["precision"] for r in ok]),
-                "rmse_x_m": rx, "rmse_y_m": ry, "failures": _failure_reasons(all_regs),
-            } if sift_on else None,
+                "rmse_x_m": rx,
+                "rmse_y_m": ry,
+                "failures": _failure_reasons(all_regs),
+            }
+            if sift_on
+            else None,
         },
         "checks": [c.as_dict() for c in checks],
         "checks_failed": failed,

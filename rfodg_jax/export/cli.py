@@ -13,8 +13,8 @@ from pathlib import Path
 from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 
-from rfodg_jax.dataset.reader import Dataset, DatasetError
 from rfodg_jax.core.errors import RfodgError
+from rfodg_jax.dataset.reader import Dataset, DatasetError
 
 DEFAULTS = {"format": None, "out": None, "flights": None, "storage": "mcap", "kml_every_s": 1.0}
 FORMATS = ("csv", "rosbag", "kml")

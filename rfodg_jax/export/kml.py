@@ -19,13 +19,22 @@ def _coords(lon, lat, alt, step: int) -> str:
     return " ".join(f"{lon[i]:.8f},{lat[i]:.8f},{alt[i]:.2f}" for i in idx)
 
 
-KML_COLUMNS = ["timestamp", "gt_longitude", "gt_latitude", "gt_amsl", "longitude", "latitude", "gps_altitude",
-               "gps_stamp"]
+KML_COLUMNS = [
+    "timestamp",
+    "gt_longitude",
+    "gt_latitude",
+    "gt_amsl",
+    "longitude",
+    "latitude",
+    "gps_altitude",
+    "gps_stamp",
+]
 
 
 def flight_kml(ds: Dataset, flight_id: int, every_s: float = 1.0) -> ET.ElementTree:
-    return track_kml(f"{ds.root.name} flight {flight_id}", ds.flight_arrays(flight_id, KML_COLUMNS), ds.row_rate_hz,
-                     every_s)
+    return track_kml(
+        f"{ds.root.name} flight {flight_id}", ds.flight_arrays(flight_id, KML_COLUMNS), ds.row_rate_hz, every_s
+    )
 
 
 def track_kml(name: str, a: dict, row_rate_hz: float, every_s: float = 1.0) -> ET.ElementTree:
@@ -43,8 +52,10 @@ def track_kml(name: str, a: dict, row_rate_hz: float, every_s: float = 1.0) -> E
         ET.SubElement(ls, f"{{{KML_NS}}}width").text = "2"
     # GPS: one vertex per fix (the rows hold each fix until the next).
     new_fix = sample_rows(a["gps_stamp"])
-    tracks = [("true path", "#truth", a["gt_longitude"], a["gt_latitude"], a["gt_amsl"], step),
-              ("GPS track", "#gps", a["longitude"][new_fix], a["latitude"][new_fix], a["gps_altitude"][new_fix], 1)]
+    tracks = [
+        ("true path", "#truth", a["gt_longitude"], a["gt_latitude"], a["gt_amsl"], step),
+        ("GPS track", "#gps", a["longitude"][new_fix], a["latitude"][new_fix], a["gps_altitude"][new_fix], 1),
+    ]
     for name, style, lon, lat, alt, st in tracks:
         pm = ET.SubElement(doc, f"{{{KML_NS}}}Placemark")
         ET.SubElement(pm, f"{{{KML_NS}}}name").text = name
@@ -70,5 +81,7 @@ def kml_name(flight_id: int) -> str:
 def export_kml(ds: Dataset, out_dir, flight_ids=None, every_s: float = 1.0) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return [write_kml(flight_kml(ds, fid, every_s), out_dir / kml_name(fid))
-            for fid in (flight_ids if flight_ids is not None else ds.flight_ids)]
+    return [
+        write_kml(flight_kml(ds, fid, every_s), out_dir / kml_name(fid))
+        for fid in (flight_ids if flight_ids is not None else ds.flight_ids)
+    ]

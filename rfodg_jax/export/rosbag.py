@@ -27,20 +27,29 @@ from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-from rfodg_jax.dataset.reader import Dataset, DatasetError, sample_rows
-from rfodg_jax.dataset.poses import rotations
 from rfodg_jax.core.constants import ISA_G0_MPS2, ISA_LAPSE_K_PER_M, ISA_R_AIR_J_PER_KG_K, ISA_T0_K
 from rfodg_jax.core.math3d import rpy_to_quat_wxyz
+from rfodg_jax.dataset.poses import rotations
+from rfodg_jax.dataset.reader import Dataset, DatasetError, sample_rows
 
 TYPESTORE = Stores.ROS2_HUMBLE
 WORLD = "world"
 
 # /tf_static is latched (transient local), as tf2's static broadcaster offers it.
 _INF = QosTime(sec=2147483647, nsec=4294967295)
-_LATCHED = [Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE,
-                durability=QosDurability.TRANSIENT_LOCAL, deadline=_INF, lifespan=_INF,
-                liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=_INF,
-                avoid_ros_namespace_conventions=False)]
+_LATCHED = [
+    Qos(
+        history=QosHistory.KEEP_LAST,
+        depth=1,
+        reliability=QosReliability.RELIABLE,
+        durability=QosDurability.TRANSIENT_LOCAL,
+        deadline=_INF,
+        lifespan=_INF,
+        liveliness=QosLiveliness.AUTOMATIC,
+        liveliness_lease_duration=_INF,
+        avoid_ros_namespace_conventions=False,
+    )
+]
 
 
 def _ns(t_s: float) -> int:
@@ -94,50 +103,88 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         statics = []
         for f in m["tf"]:
             qw, qx, qy, qz = (float(v) for v in rpy_to_quat_wxyz(*f["rotation_rpy"]))
-            statics.append(TfStamped(header=bag.header(0.0, f["parent"]), child_frame_id=f["child"],
-                                     transform=Transform(translation=Vec3(x=f["translation"][0], y=f["translation"][1],
-                                                                          z=f["translation"][2]),
-                                                         rotation=Quat(x=qx, y=qy, z=qz, w=qw))))
+            statics.append(
+                TfStamped(
+                    header=bag.header(0.0, f["parent"]),
+                    child_frame_id=f["child"],
+                    transform=Transform(
+                        translation=Vec3(x=f["translation"][0], y=f["translation"][1], z=f["translation"][2]),
+                        rotation=Quat(x=qx, y=qy, z=qz, w=qw),
+                    ),
+                )
+            )
         bag.write("/tf_static", "tf2_msgs/msg/TFMessage", TFMessage(transforms=statics), 0.0, latched=True)
 
         t = a["timestamp"]
         Imu = T["sensor_msgs/msg/Imu"]
         acc_var, gyr_var = imu["accel_noise_sigma_mps2"] ** 2, imu["gyro_noise_sigma_radps"] ** 2
         for i in sample_rows(a["imu_stamp"]):
-            bag.write("/imu/data", "sensor_msgs/msg/Imu", Imu(
-                header=bag.header(a["imu_stamp"][i], imu.get("frame_id", "imu_link")),
-                orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=np.r_[-1.0, np.zeros(8)],
-                angular_velocity=Vec3(x=float(a["angular_vel_x"][i]), y=float(a["angular_vel_y"][i]), z=float(a["angular_vel_z"][i])),
-                angular_velocity_covariance=np.diag([gyr_var] * 3).ravel(),
-                linear_acceleration=Vec3(x=float(a["linear_acc_x"][i]), y=float(a["linear_acc_y"][i]), z=float(a["linear_acc_z"][i])),
-                linear_acceleration_covariance=np.diag([acc_var] * 3).ravel()), a["imu_stamp"][i])
+            bag.write(
+                "/imu/data",
+                "sensor_msgs/msg/Imu",
+                Imu(
+                    header=bag.header(a["imu_stamp"][i], imu.get("frame_id", "imu_link")),
+                    orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0),
+                    orientation_covariance=np.r_[-1.0, np.zeros(8)],
+                    angular_velocity=Vec3(
+                        x=float(a["angular_vel_x"][i]), y=float(a["angular_vel_y"][i]), z=float(a["angular_vel_z"][i])
+                    ),
+                    angular_velocity_covariance=np.diag([gyr_var] * 3).ravel(),
+                    linear_acceleration=Vec3(
+                        x=float(a["linear_acc_x"][i]), y=float(a["linear_acc_y"][i]), z=float(a["linear_acc_z"][i])
+                    ),
+                    linear_acceleration_covariance=np.diag([acc_var] * 3).ravel(),
+                ),
+                a["imu_stamp"][i],
+            )
 
         Fix, Status = T["sensor_msgs/msg/NavSatFix"], T["sensor_msgs/msg/NavSatStatus"]
         hv, vv = gps["horizontal_sigma_m"] ** 2, gps["vertical_sigma_m"] ** 2
         for i in sample_rows(a["gps_stamp"]):
             ok = bool(np.isfinite(a["latitude"][i]))
-            bag.write("/gps/fix", "sensor_msgs/msg/NavSatFix", Fix(
-                header=bag.header(a["gps_stamp"][i], gps.get("frame_id", "gps_link")),
-                status=Status(status=0 if ok else -1, service=1),
-                latitude=float(a["latitude"][i]), longitude=float(a["longitude"][i]), altitude=float(a["gps_altitude"][i]),
-                position_covariance=np.diag([hv, hv, vv]).ravel(), position_covariance_type=2), a["gps_stamp"][i])
+            bag.write(
+                "/gps/fix",
+                "sensor_msgs/msg/NavSatFix",
+                Fix(
+                    header=bag.header(a["gps_stamp"][i], gps.get("frame_id", "gps_link")),
+                    status=Status(status=0 if ok else -1, service=1),
+                    latitude=float(a["latitude"][i]),
+                    longitude=float(a["longitude"][i]),
+                    altitude=float(a["gps_altitude"][i]),
+                    position_covariance=np.diag([hv, hv, vv]).ravel(),
+                    position_covariance_type=2,
+                ),
+                a["gps_stamp"][i],
+            )
 
         Pressure = T["sensor_msgs/msg/FluidPressure"]
         for i in sample_rows(a["baro_stamp"]):
             p = float(a["baro_pressure"][i])
             temp = ISA_T0_K - ISA_LAPSE_K_PER_M * float(a["gt_amsl"][i])  # ISA: dp/dh = −ρ g, for the variance only
             sigma_pa = p / (ISA_R_AIR_J_PER_KG_K * temp) * ISA_G0_MPS2 * baro["altitude_noise_sigma_m"]
-            bag.write("/baro/pressure", "sensor_msgs/msg/FluidPressure", Pressure(
-                header=bag.header(a["baro_stamp"][i], "base_link"), fluid_pressure=p, variance=sigma_pa ** 2),
-                a["baro_stamp"][i])
+            bag.write(
+                "/baro/pressure",
+                "sensor_msgs/msg/FluidPressure",
+                Pressure(header=bag.header(a["baro_stamp"][i], "base_link"), fluid_pressure=p, variance=sigma_pa**2),
+                a["baro_stamp"][i],
+            )
 
         Range = T["sensor_msgs/msg/Range"]
         for i in sample_rows(a["lidar_stamp"]):
             r = float(a["lidar_range"][i])
-            bag.write("/lidar/range", "sensor_msgs/msg/Range", Range(
-                header=bag.header(a["lidar_stamp"][i], lidar.get("frame_id", "lidar_link")), radiation_type=1,
-                field_of_view=0.01, min_range=float(lidar["min_range_m"]), max_range=float(lidar["max_range_m"]),
-                range=r if math.isfinite(r) else math.inf), a["lidar_stamp"][i])
+            bag.write(
+                "/lidar/range",
+                "sensor_msgs/msg/Range",
+                Range(
+                    header=bag.header(a["lidar_stamp"][i], lidar.get("frame_id", "lidar_link")),
+                    radiation_type=1,
+                    field_of_view=0.01,
+                    min_range=float(lidar["min_range_m"]),
+                    max_range=float(lidar["max_range_m"]),
+                    range=r if math.isfinite(r) else math.inf,
+                ),
+                a["lidar_stamp"][i],
+            )
 
         Image, Info = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CameraInfo"]
         RoI = T["sensor_msgs/msg/RegionOfInterest"]
@@ -146,23 +193,61 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         for i in np.flatnonzero([n is not None for n in a["image_name"]]):
             rgb = ds.image(a["image_name"][i])
             h, wd = rgb.shape[:2]
-            bag.write("/camera/image_raw", "sensor_msgs/msg/Image", Image(
-                header=bag.header(t[i], frame), height=h, width=wd, encoding="rgb8", is_bigendian=0, step=3 * wd,
-                data=np.ascontiguousarray(rgb).ravel()), t[i])
-            bag.write("/camera/camera_info", "sensor_msgs/msg/CameraInfo", Info(
-                header=bag.header(t[i], frame), height=ci["height"], width=ci["width"],
-                distortion_model=ci["distortion_model"], d=np.asarray(ci["D"], float), k=np.asarray(ci["K"], float),
-                r=np.asarray(ci["R"], float), p=np.asarray(ci["P"], float), binning_x=0, binning_y=0,
-                roi=RoI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)), t[i])
+            bag.write(
+                "/camera/image_raw",
+                "sensor_msgs/msg/Image",
+                Image(
+                    header=bag.header(t[i], frame),
+                    height=h,
+                    width=wd,
+                    encoding="rgb8",
+                    is_bigendian=0,
+                    step=3 * wd,
+                    data=np.ascontiguousarray(rgb).ravel(),
+                ),
+                t[i],
+            )
+            bag.write(
+                "/camera/camera_info",
+                "sensor_msgs/msg/CameraInfo",
+                Info(
+                    header=bag.header(t[i], frame),
+                    height=ci["height"],
+                    width=ci["width"],
+                    distortion_model=ci["distortion_model"],
+                    d=np.asarray(ci["D"], float),
+                    k=np.asarray(ci["K"], float),
+                    r=np.asarray(ci["R"], float),
+                    p=np.asarray(ci["P"], float),
+                    binning_x=0,
+                    binning_y=0,
+                    roi=RoI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+                ),
+                t[i],
+            )
             if "depth_name" in a and a["depth_name"][i] is not None:
                 d = ds.image(a["depth_name"][i]).astype("<u2")
-                bag.write("/camera/depth/image_raw", "sensor_msgs/msg/Image", Image(
-                    header=bag.header(t[i], frame), height=d.shape[0], width=d.shape[1], encoding="16UC1",
-                    is_bigendian=0, step=2 * d.shape[1], data=np.frombuffer(d.tobytes(), np.uint8)), t[i])
+                bag.write(
+                    "/camera/depth/image_raw",
+                    "sensor_msgs/msg/Image",
+                    Image(
+                        header=bag.header(t[i], frame),
+                        height=d.shape[0],
+                        width=d.shape[1],
+                        encoding="16UC1",
+                        is_bigendian=0,
+                        step=2 * d.shape[1],
+                        data=np.frombuffer(d.tobytes(), np.uint8),
+                    ),
+                    t[i],
+                )
 
         Odom = T["nav_msgs/msg/Odometry"]
-        PoseCov, TwistCov, Twist = (T["geometry_msgs/msg/PoseWithCovariance"], T["geometry_msgs/msg/TwistWithCovariance"],
-                                    T["geometry_msgs/msg/Twist"])
+        PoseCov, TwistCov, Twist = (
+            T["geometry_msgs/msg/PoseWithCovariance"],
+            T["geometry_msgs/msg/TwistWithCovariance"],
+            T["geometry_msgs/msg/Twist"],
+        )
         qw, qx, qy, qz = a["qw"], a["qx"], a["qy"], a["qz"]
         # Odometry's twist is in the child frame (base_link): Rᵀ v for every row at once.
         R = rotations(a)
@@ -170,17 +255,44 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
         for i in range(len(t)):
             q = Quat(x=float(qx[i]), y=float(qy[i]), z=float(qz[i]), w=float(qw[i]))
             pos = (float(a["tx"][i]), float(a["ty"][i]), float(a["tz"][i]))
-            bag.write("/tf", "tf2_msgs/msg/TFMessage", TFMessage(transforms=[TfStamped(
-                header=bag.header(t[i], WORLD), child_frame_id="base_link",
-                transform=Transform(translation=Vec3(x=pos[0], y=pos[1], z=pos[2]), rotation=q))]), t[i])
+            bag.write(
+                "/tf",
+                "tf2_msgs/msg/TFMessage",
+                TFMessage(
+                    transforms=[
+                        TfStamped(
+                            header=bag.header(t[i], WORLD),
+                            child_frame_id="base_link",
+                            transform=Transform(translation=Vec3(x=pos[0], y=pos[1], z=pos[2]), rotation=q),
+                        )
+                    ]
+                ),
+                t[i],
+            )
             v_b = v_body[i]
-            bag.write("/ground_truth/odom", "nav_msgs/msg/Odometry", Odom(
-                header=bag.header(t[i], WORLD), child_frame_id="base_link",
-                pose=PoseCov(pose=Pose(position=Point(x=pos[0], y=pos[1], z=pos[2]), orientation=q), covariance=np.zeros(36)),
-                twist=TwistCov(twist=Twist(linear=Vec3(x=float(v_b[0]), y=float(v_b[1]), z=float(v_b[2])),
-                                           angular=Vec3(x=float(a["gt_angular_vel_x"][i]), y=float(a["gt_angular_vel_y"][i]),
-                                                        z=float(a["gt_angular_vel_z"][i]))),
-                               covariance=np.zeros(36))), t[i])
+            bag.write(
+                "/ground_truth/odom",
+                "nav_msgs/msg/Odometry",
+                Odom(
+                    header=bag.header(t[i], WORLD),
+                    child_frame_id="base_link",
+                    pose=PoseCov(
+                        pose=Pose(position=Point(x=pos[0], y=pos[1], z=pos[2]), orientation=q), covariance=np.zeros(36)
+                    ),
+                    twist=TwistCov(
+                        twist=Twist(
+                            linear=Vec3(x=float(v_b[0]), y=float(v_b[1]), z=float(v_b[2])),
+                            angular=Vec3(
+                                x=float(a["gt_angular_vel_x"][i]),
+                                y=float(a["gt_angular_vel_y"][i]),
+                                z=float(a["gt_angular_vel_z"][i]),
+                            ),
+                        ),
+                        covariance=np.zeros(36),
+                    ),
+                ),
+                t[i],
+            )
         counts = dict(bag.counts)
     tmp.rename(path)  # the bag is complete or absent
     tmp.parent.rmdir()
@@ -191,5 +303,7 @@ def export_rosbag(ds: Dataset, out_dir, flight_ids=None, storage: str = "mcap") 
     """``out_dir/flight_NNNNNN/`` (a rosbag2 folder) per flight; returns {flight_id: counts}."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return {fid: write_flight_bag(ds, fid, out_dir / f"flight_{fid:06d}", storage)
-            for fid in (flight_ids if flight_ids is not None else ds.flight_ids)}
+    return {
+        fid: write_flight_bag(ds, fid, out_dir / f"flight_{fid:06d}", storage)
+        for fid in (flight_ids if flight_ids is not None else ds.flight_ids)
+    }

@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.flights import waypoint_path
 from rfodg_jax.core.pytree import pytree_dataclass
+from rfodg_jax.flights import waypoint_path
 from rfodg_jax.flights.waypoint_path import WaypointPath
 
 CIRCLE, LEMNISCATE = 0, 1
@@ -104,8 +104,8 @@ def position(traj, t_s):
 def derivatives(traj, t_s):
     """(p, v, a, j) at t_s, by nested forward-mode differentiation of :func:`position`."""
     one = jnp.ones_like(t_s)
-    d1 = lambda t: jax.jvp(lambda s: position(traj, s), (t,), (one,))  # noqa: E731  (p, v)
-    d2 = lambda t: jax.jvp(d1, (t,), (one,))  # noqa: E731  ((p, v), (v, a))
+    d1 = lambda t: jax.jvp(lambda s: position(traj, s), (t,), (one,))
+    d2 = lambda t: jax.jvp(d1, (t,), (one,))
     ((p, v), (_, a)), (_, (_, j)) = jax.jvp(d2, (t_s,), (one,))
     return p, v, a, j
 

@@ -49,7 +49,7 @@ class PlacementConfig:
     terrain_elevation_m: tuple = (-1e9, 1e9)  # the terrain under the whole path stays in this band (m AMSL)
 
     @classmethod
-    def from_cfg(cls, t) -> "PlacementConfig":
+    def from_cfg(cls, t) -> PlacementConfig:
         def rng(name, lo_ok, strict=True):
             return read_range(t, name, getattr(cls, name), "trajectory", lo_ok, strict)
 
@@ -74,7 +74,8 @@ class PlacementConfig:
             max_speed_mps=float(t.get("max_speed_mps", cls.max_speed_mps)),
             max_accel_mps2=float(t.get("max_accel_mps2", cls.max_accel_mps2)),
             max_attempts=int(t.get("max_attempts", cls.max_attempts)),
-            terrain_elevation_m=cls.terrain_elevation_m if t.get("terrain_elevation_m") is None
+            terrain_elevation_m=cls.terrain_elevation_m
+            if t.get("terrain_elevation_m") is None
             else read_range(t, "terrain_elevation_m", None, "trajectory"),
         )
         if cfg.max_attempts < 1:
@@ -117,11 +118,22 @@ def sample_candidate(key, hf: Heightfield, cfg: PlacementConfig):
         "speed within max_speed_mps": jnp.max(jnp.linalg.norm(v, axis=-1)) <= cfg.max_speed_mps,
         "acceleration within max_accel_mps2": jnp.max(jnp.linalg.norm(a, axis=-1)) <= cfg.max_accel_mps2,
         "terrain under the path within terrain_elevation_m": jnp.all(
-            (ground >= cfg.terrain_elevation_m[0]) & (ground <= cfg.terrain_elevation_m[1])),
+            (ground >= cfg.terrain_elevation_m[0]) & (ground <= cfg.terrain_elevation_m[1])
+        ),
     }
     traj = dataclasses.replace(traj, center_m=jnp.array([cx, cy, cz]))
-    return traj, checks, {"clearance_m": clearance, "tilt_rad": tilt, "heading_rad": heading, "speed_mps": speed,
-                          "min_agl_m": jnp.min(agl), "mean_agl_m": jnp.mean(agl)}
+    return (
+        traj,
+        checks,
+        {
+            "clearance_m": clearance,
+            "tilt_rad": tilt,
+            "heading_rad": heading,
+            "speed_mps": speed,
+            "min_agl_m": jnp.min(agl),
+            "mean_agl_m": jnp.mean(agl),
+        },
+    )
 
 
 def _node_bounds(hf):
@@ -134,7 +146,7 @@ def _place_one(key, hf, cfg):
     trajs, checks, info = jax.vmap(lambda k: sample_candidate(k, hf, cfg))(keys)
     ok = jnp.all(jnp.stack(list(checks.values())), axis=0)
     best = jnp.argmax(ok)  # first valid candidate
-    pick = lambda x: x[best]  # noqa: E731
+    pick = lambda x: x[best]
     return jax.tree_util.tree_map(pick, trajs), jnp.any(ok), checks, jax.tree_util.tree_map(pick, info)
 
 

@@ -69,5 +69,5 @@ def stack_paths(paths: list) -> WaypointPath:
         bb, cc = pad(p["breaks_s"], p["coef_m"], K)
         ybb, ycc = pad(p["yaw_breaks_s"], p["yaw_coef"], M)
         b.append(bb), c.append(cc), yb.append(ybb), yc.append(ycc)
-    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    f32 = lambda x: np.asarray(x, np.float32)
     return WaypointPath(f32(b), f32(c), f32(yb), f32(yc), f32([p["duration_s"] for p in paths]))

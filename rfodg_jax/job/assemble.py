@@ -18,24 +18,32 @@ from rfodg_jax.sensors.camera import image_names
 _STORED = [n for n in cols.SPOOL_DTYPES if n in cols.BY_NAME]
 
 
-def write_flights_shard(out, name: str, spool: BatchSpool, i0: int, i1: int, ids, n_rows, s, region, flight_recs,
-                        crash_t, frames: dict) -> dict:
+def write_flights_shard(
+    out, name: str, spool: BatchSpool, i0: int, i1: int, ids, n_rows, s, region, flight_recs, crash_t, frames: dict
+) -> dict:
     """Write the shard ``name`` of spool flights [i0, i1); ``frames`` maps a flight's index in the
     shard to its rows with a written frame. Updates ``flight_recs`` with each flight's results and
     returns the shard's manifest record."""
     parts: dict[str, list] = {}
     results = []
     for j, i in enumerate(range(i0, i1)):
-        flight_cols, res = _flight_rows(spool, i, int(n_rows[j]), int(ids[j]), s, frames.get(j, np.zeros(0, np.int64)),
-                                        crash_t[j], name)
+        flight_cols, res = _flight_rows(
+            spool, i, int(n_rows[j]), int(ids[j]), s, frames.get(j, np.zeros(0, np.int64)), crash_t[j], name
+        )
         for k, v in flight_cols.items():
             parts.setdefault(k, []).append(v)
         flight_recs[j].update({k: v for k, v in res.items() if k != "flight_id"})
         results.append(res)
     columns = _host_columns({k: np.concatenate(v) for k, v in parts.items()}, region)
     rec = write_shard(out / name, columns, {"seed": s.seed, "flight_ids": [int(x) for x in ids]}, s.compression)
-    return {"path": name, "rows": rec["rows"], "sha256": rec["sha256"], "seed": s.seed,
-            "flight_ids": [int(x) for x in ids], "flight_results": results}
+    return {
+        "path": name,
+        "rows": rec["rows"],
+        "sha256": rec["sha256"],
+        "seed": s.seed,
+        "flight_ids": [int(x) for x in ids],
+        "flight_results": results,
+    }
 
 
 def _flight_rows(spool: BatchSpool, i: int, n: int, flight_id: int, s, rows_with_frames, crash_t: float, shard: str):
@@ -59,12 +67,14 @@ def _flight_rows(spool: BatchSpool, i: int, n: int, flight_id: int, s, rows_with
     pos = [c[a] for a in ("tx", "ty", "tz")]
     err = np.sqrt(sum((p - spool.flight(r, i, n)) ** 2 for p, r in zip(pos, ("ref_x", "ref_y", "ref_z"))))
     res = {
-        "flight_id": flight_id, "rows": n, "crashed": bool(crashed.any()),
+        "flight_id": flight_id,
+        "rows": n,
+        "crashed": bool(crashed.any()),
         "crash_time_s": float(crash_t) if crashed.any() and np.isfinite(crash_t) else None,
         "crash_position": [float(p[np.argmax(crashed)]) for p in pos] if crashed.any() else None,
         "tracking_rms_m": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
         "tracking_max_m": float(err[ok].max()) if ok.any() else None,
-        "frames": int(len(rows_with_frames)),
+        "frames": len(rows_with_frames),
         "shard": shard,
     }
     return c, res

@@ -19,13 +19,13 @@ def main(cfg: DictConfig) -> None:
     # Libraries (JAX, MJX) chat at INFO on the root logger; keep their warnings, show our progress.
     logging.getLogger().setLevel(logging.WARNING)
     log.setLevel(logging.INFO)
-    from rfodg_jax.job import compile_cache
-    from rfodg_jax.terrain import default_region
-    from rfodg_jax.core.errors import RfodgError
-    from rfodg_jax.job.generate import generate
-
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
+
+    from rfodg_jax.core.errors import RfodgError
+    from rfodg_jax.job import compile_cache
+    from rfodg_jax.job.generate import generate
+    from rfodg_jax.terrain import default_region
 
     hc = HydraConfig.get()
     compile_cache.enable(default_region.cache_dir((cfg.get("terrain") or {}).get("cache_dir")).parent)

@@ -22,11 +22,15 @@ def finalize(s: Settings, job: JobPlan, manifest: dict, mesh, stage_s: dict, t_s
     flights = manifest["flights"]
     write_overview(s.out_dir, job, flights)
     manifest["summary"] = {
-        "flights": s.num_flights, "rows": int(job.n_rows.sum()), "crashed_flights": sum(f["crashed"] for f in flights),
+        "flights": s.num_flights,
+        "rows": int(job.n_rows.sum()),
+        "crashed_flights": sum(f["crashed"] for f in flights),
         "frames": int(sum(f.get("frames", 0) for f in flights)),
         "tracking_rms_m_median": float(np.median([f["tracking_rms_m"] for f in flights])),
-        "wall_time_s": round(time.time() - t_start, 2), "jax_backend": jax.default_backend(),
-        "devices": sharding.device_count(mesh), "device_memory_peak_mb": device_peak_mb(),
+        "wall_time_s": round(time.time() - t_start, 2),
+        "jax_backend": jax.default_backend(),
+        "devices": sharding.device_count(mesh),
+        "device_memory_peak_mb": device_peak_mb(),
         "stage_s": {k: round(v, 2) for k, v in stage_s.items()},
     }
     manifest["complete"] = True
@@ -36,12 +40,22 @@ def finalize(s: Settings, job: JobPlan, manifest: dict, mesh, stage_s: dict, t_s
 def write_overview(out, job: JobPlan, flights: list) -> None:
     """region/overview.png: each flight's reference up to its end (or its crash) over the orthophoto."""
     pos = jax.jit(jax.vmap(jax.vmap(position, in_axes=(None, 0)), in_axes=(0, 0)))
-    t = np.stack([np.linspace(0, f["duration"] if not f["crashed"] else (f["crash_time_s"] or f["duration"]), 400)
-                  for f in flights]).astype(np.float32)
+    t = np.stack(
+        [
+            np.linspace(0, f["duration"] if not f["crashed"] else (f["crash_time_s"] or f["duration"]), 400)
+            for f in flights
+        ]
+    ).astype(np.float32)
     p = np.asarray(pos(jax.tree_util.tree_map(jnp.asarray, job.trajs), jnp.asarray(t)))
     paths = [(p[i, :, 0], p[i, :, 1]) for i in range(len(flights))]
-    draw_overview(out / "region" / "overview.png", job.region.ortho_rgb, job.region.ortho_grid, paths,
-                  [f["type"] for f in flights], [f["crashed"] for f in flights])
+    draw_overview(
+        out / "region" / "overview.png",
+        job.region.ortho_rgb,
+        job.region.ortho_grid,
+        paths,
+        [f["type"] for f in flights],
+        [f["crashed"] for f in flights],
+    )
 
 
 def device_peak_mb():

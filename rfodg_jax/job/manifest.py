@@ -33,24 +33,36 @@ def job_fingerprint(s: Settings, cfg_dict: dict) -> str:
     return mf.fingerprint(fp_input)
 
 
-def build_manifest(s: Settings, cfg_dict: dict, fp: str, job: JobPlan, flight_keys, looks_rec: list,
-                   sweep: dict | None) -> dict:
+def build_manifest(
+    s: Settings, cfg_dict: dict, fp: str, job: JobPlan, flight_keys, looks_rec: list, sweep: dict | None
+) -> dict:
     """The manifest of a job that has not simulated anything yet (``complete: false``, no shards)."""
     sensors_manifest, tf = s.sensors.manifest(s.row_rate_hz)
     sensors_manifest["camera"]["frames_rendered"] = s.rendering
     _warn_depth_range(s, job)
     manifest = {
-        "format_version": mf.FORMAT_VERSION, "complete": False, "fingerprint": fp, "engine": mf.engine_info(),
-        "config": cfg_dict, "seed": s.seed,
+        "format_version": mf.FORMAT_VERSION,
+        "complete": False,
+        "fingerprint": fp,
+        "engine": mf.engine_info(),
+        "config": cfg_dict,
+        "seed": s.seed,
         "world_frame": job.region.frame.to_dict(),
         "region": region_record(job.region),
         "environment": {"wind": s.wind.manifest()},
         "physics": physics_record(s),
         "rows": {"rate_hz": s.row_rate_hz, "sorted_by": ["flight_id", "timestamp"]},
-        "sensors": sensors_manifest, "tf": tf,
+        "sensors": sensors_manifest,
+        "tf": tf,
         "render": {**s.render.manifest(), "enabled": s.rendering},
-        "flights": [{"flight_id": int(job.ids[i]), **{k: v for k, v in job.records[i].items() if k != "flight_id"},
-                     "duration": float(job.durations[i])} for i in range(len(job.ids))],
+        "flights": [
+            {
+                "flight_id": int(job.ids[i]),
+                **{k: v for k, v in job.records[i].items() if k != "flight_id"},
+                "duration": float(job.durations[i]),
+            }
+            for i in range(len(job.ids))
+        ],
         "shards": [],
     }
     if job.mission_block is not None:
@@ -70,13 +82,18 @@ def build_manifest(s: Settings, cfg_dict: dict, fp: str, job: JobPlan, flight_ke
 def region_record(region: terrain.Region) -> dict:
     """The manifest's ``region``: the files written, bounds, resolutions and sources."""
     return {
-        **terrain.REGION_FILES, "overview": "region/overview.png",
-        "bounds_world": list(region.grid.bounds_m), "bounds_wgs84": region.bounds_wgs84(),
-        "resolution_m": region.grid.res_m, "ortho_resolution_m": region.ortho_grid.res_m,
+        **terrain.REGION_FILES,
+        "overview": "region/overview.png",
+        "bounds_world": list(region.grid.bounds_m),
+        "bounds_wgs84": region.bounds_wgs84(),
+        "resolution_m": region.grid.res_m,
+        "ortho_resolution_m": region.ortho_grid.res_m,
         "size_px": [region.grid.nx, region.grid.ny],
         "elevation_range_m": [float(region.dem_m.min()), float(region.dem_m.max())],
-        "source_dem": region.source_dem, "source_ortho": region.source_ortho,
-        "ortho_is_shaded_relief": region.source_ortho is None, "ortho_coverage": region.ortho_coverage,
+        "source_dem": region.source_dem,
+        "source_ortho": region.source_ortho,
+        "ortho_is_shaded_relief": region.source_ortho is None,
+        "ortho_coverage": region.ortho_coverage,
         "nodata_filled": region.nodata_filled,
     }
 
@@ -85,16 +102,24 @@ def physics_record(s: Settings) -> dict:
     """The manifest's ``physics``: engine, rate, contact mode, vehicle and controller."""
     return {
         "engine": engines.get(s.engine).DESCRIPTION,
-        "rate_hz": s.physics_rate_hz, "integrator": "Euler",
+        "rate_hz": s.physics_rate_hz,
+        "integrator": "Euler",
         "terrain_contact": s.terrain_contact,
-        "crash_check": "MJX sphere-heightfield contact" if s.terrain_contact else "height query h(x, y) under the collision sphere",
-        "vehicle": dataclasses.asdict(s.vehicle), "controller": dataclasses.asdict(s.controller),
+        "crash_check": "MJX sphere-heightfield contact"
+        if s.terrain_contact
+        else "height query h(x, y) under the collision sphere",
+        "vehicle": dataclasses.asdict(s.vehicle),
+        "controller": dataclasses.asdict(s.controller),
     }
 
 
 def _warn_depth_range(s: Settings, job: JobPlan) -> None:
     if s.rendering and s.render.depth and float(np.max(job.info["mean_agl_m"])) > 0.8 * s.render.depth_limit_m:
-        log.warning("depth PNGs hold at most %.3f m at render.depth_scale_m=%g; flights here are up to %.0f m above "
-                    "the terrain, so deeper pixels are written as 0 (no measurement); raise render.depth_scale_m "
-                    "(e.g. 0.002 for 131 m) to keep them", s.render.depth_limit_m, s.render.depth_scale_m,
-                    float(np.max(job.info["mean_agl_m"])))
+        log.warning(
+            "depth PNGs hold at most %.3f m at render.depth_scale_m=%g; flights here are up to %.0f m above "
+            "the terrain, so deeper pixels are written as 0 (no measurement); raise render.depth_scale_m "
+            "(e.g. 0.002 for 131 m) to keep them",
+            s.render.depth_limit_m,
+            s.render.depth_scale_m,
+            float(np.max(job.info["mean_agl_m"])),
+        )

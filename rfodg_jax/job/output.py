@@ -33,8 +33,10 @@ def inspect_output(out: Path, fp: str, overwrite: bool) -> tuple[dict, bool]:
     if not man_path.exists():
         stray = [q.name for q in out.iterdir() if not q.name.startswith(".")]
         if stray and not overwrite:
-            raise OutputError(f"output.dir {out} is not empty and holds no rfodg dataset ({', '.join(stray[:5])}); "
-                              "choose a new folder or set output.overwrite=true")
+            raise OutputError(
+                f"output.dir {out} is not empty and holds no rfodg dataset ({', '.join(stray[:5])}); "
+                "choose a new folder or set output.overwrite=true"
+            )
         return {}, False
     try:
         old = json.loads(man_path.read_text())
@@ -42,16 +44,21 @@ def inspect_output(out: Path, fp: str, overwrite: bool) -> tuple[dict, bool]:
         raise OutputError(f"{man_path} is unreadable ({e}); remove it or set output.overwrite=true") from None
     if old.get("fingerprint") != fp:
         if not overwrite:
-            raise OutputError(f"output.dir {out} holds a dataset made with a different config or engine version; "
-                              "choose another output.dir or set output.overwrite=true to replace it")
+            raise OutputError(
+                f"output.dir {out} holds a dataset made with a different config or engine version; "
+                "choose another output.dir or set output.overwrite=true to replace it"
+            )
         return {}, True
     done = {}
     for rec in old.get("shards", []):
         q = out / rec["path"]
         if q.exists() and sha256_of(q) == rec["sha256"] and frames_present(out, q):
             done[rec["path"]] = rec
-    if old.get("complete") and len(done) == len(old.get("shards", [])) and all(
-            (out / old["region"][k]).exists() for k in ("dem", "ortho", "overview")):
+    if (
+        old.get("complete")
+        and len(done) == len(old.get("shards", []))
+        and all((out / old["region"][k]).exists() for k in ("dem", "ortho", "overview"))
+    ):
         raise AlreadyComplete()
     return done, False
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import cv2
 import numpy as np
 
@@ -12,8 +11,15 @@ from rfodg_jax.terrain.region import WorldGrid
 _COLOURS = {"circle": (255, 170, 0), "lemniscate": (0, 200, 255), "mission": (255, 80, 200)}  # RGB
 
 
-def draw_overview(path, ortho_rgb: np.ndarray, ortho_grid: WorldGrid, paths_xy: list, kinds: list, crashed: list,
-                  max_width_px: int = 1600) -> None:
+def draw_overview(
+    path,
+    ortho_rgb: np.ndarray,
+    ortho_grid: WorldGrid,
+    paths_xy: list,
+    kinds: list,
+    crashed: list,
+    max_width_px: int = 1600,
+) -> None:
     """Write a PNG of the orthophoto (downsampled) with paths (world x, y arrays) drawn;
     crashed flights in red with a cross where they ended."""
     h, w = ortho_rgb.shape[:2]

@@ -30,9 +30,13 @@ def load_terrain(cfg: DictConfig) -> terrain.Region:
         if ortho is not None:
             raise ConfigError("terrain.ortho is set but terrain.dem is not; give the DEM the orthophoto belongs to")
         dem, ortho = default_region.ensure_default_region(tc.get("cache_dir"))
-    return terrain.load_region(dem, ortho, resolution_m=tc.get("resolution_m"),
-                               ortho_resolution_m=float(tc.get("ortho_resolution_m", 1.0)),
-                               relief_resolution_m=tc.get("relief_resolution_m"))
+    return terrain.load_region(
+        dem,
+        ortho,
+        resolution_m=tc.get("resolution_m"),
+        ortho_resolution_m=float(tc.get("ortho_resolution_m", 1.0)),
+        relief_resolution_m=tc.get("relief_resolution_m"),
+    )
 
 
 def flight_distances_m(s: Settings, ids) -> np.ndarray | None:
@@ -78,9 +82,19 @@ def plan_job(s: Settings, cfg: DictConfig) -> JobPlan:
     region = load_terrain(cfg)
     hf = region.heightfield()
     g = region.grid
-    log.info("terrain: %s → world grid %d × %d px at %.1f m (%.0f × %.0f m), %.0f-%.0f m AMSL, %d nodata filled; ortho %s",
-             region.source_dem, g.nx, g.ny, g.res_m, g.nx * g.res_m, g.ny * g.res_m, region.dem_m.min(),
-             region.dem_m.max(), region.nodata_filled, region.source_ortho or "shaded relief")
+    log.info(
+        "terrain: %s → world grid %d × %d px at %.1f m (%.0f × %.0f m), %.0f-%.0f m AMSL, %d nodata filled; ortho %s",
+        region.source_dem,
+        g.nx,
+        g.ny,
+        g.res_m,
+        g.nx * g.res_m,
+        g.ny * g.res_m,
+        region.dem_m.min(),
+        region.dem_m.max(),
+        region.nodata_filled,
+        region.source_ortho or "shaded relief",
+    )
     ids = s.first_flight_id + np.arange(s.num_flights, dtype=np.int64)
     if s.mission is not None:
         trajs, info, durations, records, mission_block = _plan_missions(s, region, ids)
@@ -100,10 +114,16 @@ def _plan_missions(s: Settings, region, ids):
         log.warning("%s", w)
     low = int((info["min_agl_m"] < 0).sum())
     if low:
-        log.warning("%d of %d mission flights dip below the terrain along their reference (lowest %.1f m above "
-                    "it): they will crash; raise their altitudes or use terrain-relative ones", low, len(ids),
-                    float(info["min_agl_m"].min()))
-    log.info("mission %s: %d flight(s) of %.0f-%.0f s", mission_block["file"], len(ids), durations.min(), durations.max())
+        log.warning(
+            "%d of %d mission flights dip below the terrain along their reference (lowest %.1f m above "
+            "it): they will crash; raise their altitudes or use terrain-relative ones",
+            low,
+            len(ids),
+            float(info["min_agl_m"].min()),
+        )
+    log.info(
+        "mission %s: %d flight(s) of %.0f-%.0f s", mission_block["file"], len(ids), durations.min(), durations.max()
+    )
     return trajs, info, durations, records, mission_block
 
 
@@ -116,6 +136,12 @@ def _place_parametric(s: Settings, hf, ids):
     if distances is not None:
         for r, d in zip(records, distances):
             r["planned_distance_m"] = float(d)
-    log.info("placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
-             s.num_flights, s.seed, trajs.radius_m.min(), trajs.radius_m.max(), float(np.mean(info["mean_agl_m"])))
+    log.info(
+        "placed %d flights (seed %d): radius %.0f-%.0f m, mean height above terrain %.0f m",
+        s.num_flights,
+        s.seed,
+        trajs.radius_m.min(),
+        trajs.radius_m.max(),
+        float(np.mean(info["mean_agl_m"])),
+    )
     return trajs, info, durations, records

@@ -61,24 +61,44 @@ class BatchRunner:
         s, job = self.s, self.job
         planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in job.n_rows))
         chunk = stage.chunk_frames(s.render, s.sensors.camera, planned)
-        self.fbar = tqdm(total=planned, unit="frame", desc="frames", disable=not s.progress, dynamic_ncols=True,
-                         position=1)
-        self.writer = frames_io.FrameWriter(self.out, s.render.png_workers, s.render.png_compression,
-                                            max_pending=2 * chunk, on_done=self.fbar.update)
+        self.fbar = tqdm(
+            total=planned, unit="frame", desc="frames", disable=not s.progress, dynamic_ncols=True, position=1
+        )
+        self.writer = frames_io.FrameWriter(
+            self.out, s.render.png_workers, s.render.png_compression, max_pending=2 * chunk, on_done=self.fbar.update
+        )
         scene = raymarch.make_scene(job.hf, texture.texture_of(job.region))
-        self.render_stage = stage.RenderStage(s.render, s.sensors.camera, scene, raymarch.camera_for(s.sensors.camera),
-                                              self.writer, chunk, stage.default_vmap_frames(s.vmap_frames, chunk),
-                                              self.mesh)
+        self.render_stage = stage.RenderStage(
+            s.render,
+            s.sensors.camera,
+            scene,
+            raymarch.camera_for(s.sensors.camera),
+            self.writer,
+            chunk,
+            stage.default_vmap_frames(s.vmap_frames, chunk),
+            self.mesh,
+        )
 
     def run(self) -> None:
         s = self.s
-        log.info("simulating %d flights in %d batch(es) of %d on %s%s, %s, %s", s.num_flights, len(self.batches),
-                 self.batches[0][1] - self.batches[0][0], jax.default_backend(),
-                 f" × {sharding.device_count(self.mesh)} devices" if self.mesh is not None else "",
-                 "MJX" if s.engine == "mjx" else "closed-form rigid body",
-                 "MJX terrain contact" if s.terrain_contact else "height-query crash check")
-        self.bar = tqdm(total=int(self.job.n_rows.sum()), unit="row", unit_scale=True,
-                        desc="flights 0/%d" % s.num_flights, disable=not s.progress, dynamic_ncols=True)
+        log.info(
+            "simulating %d flights in %d batch(es) of %d on %s%s, %s, %s",
+            s.num_flights,
+            len(self.batches),
+            self.batches[0][1] - self.batches[0][0],
+            jax.default_backend(),
+            f" × {sharding.device_count(self.mesh)} devices" if self.mesh is not None else "",
+            "MJX" if s.engine == "mjx" else "closed-form rigid body",
+            "MJX terrain contact" if s.terrain_contact else "height-query crash check",
+        )
+        self.bar = tqdm(
+            total=int(self.job.n_rows.sum()),
+            unit="row",
+            unit_scale=True,
+            desc=f"flights 0/{s.num_flights}",
+            disable=not s.progress,
+            dynamic_ncols=True,
+        )
         self.finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rfodg-writer")
         self.shard_pool = ThreadPoolExecutor(max_workers=s.shard_workers, thread_name_prefix="rfodg-shard")
         try:
@@ -124,8 +144,19 @@ class BatchRunner:
         spool = BatchSpool(self.tmp_root / f"batch-{b0:08d}", b1 - b0, T, cols.SPOOL_DTYPES)
         try:
             states = None
-            for r0, n_valid, rows, states in batch_chunks(self.s, self.model, self.hf_dev, self.cp, self.job.trajs,
-                                                          self.flight_keys, b0, b1, self.B_dev, T, self.mesh):
+            for r0, n_valid, rows, states in batch_chunks(  # noqa: B007  (the states after the last chunk)
+                self.s,
+                self.model,
+                self.hf_dev,
+                self.cp,
+                self.job.trajs,
+                self.flight_keys,
+                b0,
+                b1,
+                self.B_dev,
+                T,
+                self.mesh,
+            ):
                 spool.put(r0, cols.rows_to_columns(rows), n_valid)
                 self.bar.update(int(np.clip(n_rows[b0:b1] - r0, 0, n_valid).sum()))
             crash_t = np.asarray(states.crash_time_s)
@@ -142,12 +173,19 @@ class BatchRunner:
             # column) are written while the batch renders.
             t0 = time.time()
             plan = self.render_stage.plan(spool, b1 - b0, self.job.n_rows[b0:b1]) if self.render_stage else {}
-            jobs = {name: self.shard_pool.submit(self._write_shard, spool, b0, f0, f1, name, crash_t, plan)
-                    for (f0, f1), name in zip(shard_ranges, names)}
+            jobs = {
+                name: self.shard_pool.submit(self._write_shard, spool, b0, f0, f1, name, crash_t, plan)
+                for (f0, f1), name in zip(shard_ranges, names)
+            }
             try:
                 if self.render_stage is not None:
-                    self.render_stage.render_batch(spool, self.job.ids[b0:b1], plan, self.flight_keys[b0:b1],
-                                                   jax.tree_util.tree_map(lambda v: v[b0:b1], self.looks))
+                    self.render_stage.render_batch(
+                        spool,
+                        self.job.ids[b0:b1],
+                        plan,
+                        self.flight_keys[b0:b1],
+                        jax.tree_util.tree_map(lambda v: v[b0:b1], self.looks),
+                    )
                     self.stage_s["render"] += time.time() - t0
                     t1 = time.time()
                     self.writer.drain()
@@ -170,9 +208,19 @@ class BatchRunner:
     def _write_shard(self, spool, b0, f0, f1, name, crash_t, plan) -> dict:
         j = self.job
         return assemble.write_flights_shard(
-            self.out, name, spool, f0 - b0, f1 - b0, j.ids[f0:f1], j.n_rows[f0:f1], self.s, j.region,
-            self.manifest["flights"][f0:f1], crash_t[f0 - b0:f1 - b0],
-            {i - (f0 - b0): plan[i] for i in range(f0 - b0, f1 - b0) if i in plan})
+            self.out,
+            name,
+            spool,
+            f0 - b0,
+            f1 - b0,
+            j.ids[f0:f1],
+            j.n_rows[f0:f1],
+            self.s,
+            j.region,
+            self.manifest["flights"][f0:f1],
+            crash_t[f0 - b0 : f1 - b0],
+            {i - (f0 - b0): plan[i] for i in range(f0 - b0, f1 - b0) if i in plan},
+        )
 
     def _restore(self, b0: int, b1: int, names: list) -> None:
         """A batch an earlier run completed: its shard records, and its flights' results kept in them."""

@@ -69,9 +69,15 @@ class Settings:
 
     def step_config(self) -> StepConfig:
         """The rollout's static step configuration for this job."""
-        return StepConfig(sensors=self.sensors, collision_radius_m=self.vehicle.collision_radius_m,
-                          touch_tolerance_m=self.touch_tolerance_m, engine=self.engine, substeps=self.substeps,
-                          terrain_contact=self.terrain_contact, wind=self.wind)
+        return StepConfig(
+            sensors=self.sensors,
+            collision_radius_m=self.vehicle.collision_radius_m,
+            touch_tolerance_m=self.touch_tolerance_m,
+            engine=self.engine,
+            substeps=self.substeps,
+            terrain_contact=self.terrain_contact,
+            wind=self.wind,
+        )
 
     @classmethod
     def from_cfg(cls, cfg: DictConfig) -> Settings:
@@ -83,14 +89,18 @@ class Settings:
         fps = output["flights_per_shard"]
         physics["batch_size"] = max(fps, physics["batch_size"] // fps * fps)  # whole shards per batch
         return cls(
-            seed=_seed(cfg.seed), **_length(cfg.trajectory, is_mission), **physics, **output,
+            seed=_seed(cfg.seed),
+            **_length(cfg.trajectory, is_mission),
+            **physics,
+            **output,
             num_flights=positive_int(cfg.trajectory.num_flights, "trajectory.num_flights"),
             first_flight_id=_first_flight_id(cfg.trajectory),
             placement=None if is_mission else placement.PlacementConfig.from_cfg(cfg.trajectory),
             mission=MissionConfig.from_cfg(cfg.get("mission")) if is_mission else None,
             vehicle=quadrotor.QuadrotorParams.from_cfg(cfg.vehicle),
             controller=ctl.ControllerConfig.from_cfg(cfg.controller),
-            physics_rate_hz=rate, row_rate_hz=row_rate,
+            physics_rate_hz=rate,
+            row_rate_hz=row_rate,
             sensors=suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate),
             render=raymarch.RenderConfig.from_cfg(rc),
             vmap_frames=_optional_positive_int(rc.get("vmap_frames") if rc is not None else None, "render.vmap_frames"),
@@ -134,11 +144,14 @@ def _length(t, is_mission: bool) -> dict:
     distance = None if t.get("distance_m") is None else read_range(t, "distance_m", None, "trajectory", low=0.0)
     if is_mission:
         if loops is not None or distance is not None:
-            raise ConfigError("trajectory.loops and trajectory.distance_m have no meaning for a mission; use "
-                              "trajectory.duration_s to cut it")
+            raise ConfigError(
+                "trajectory.loops and trajectory.distance_m have no meaning for a mission; use "
+                "trajectory.duration_s to cut it"
+            )
     elif sum(v is not None for v in (duration, loops, distance)) != 1:
-        raise ConfigError("set exactly one of trajectory.duration_s, trajectory.loops and trajectory.distance_m "
-                          "(the others to null)")
+        raise ConfigError(
+            "set exactly one of trajectory.duration_s, trajectory.loops and trajectory.distance_m (the others to null)"
+        )
     return {"duration_s": duration, "loops": loops, "distance_m": distance}
 
 
@@ -170,12 +183,18 @@ def _physics(ph, row_rate: float) -> dict:
         raise ConfigError(f"physics.touch_tolerance_m must be ≥ 0, got {touch_tol}")
     engine = str(ph.get("engine", "mjx"))
     if not engines.get(engine).HAS_TERRAIN_CONTACT and contact:
-        raise ConfigError(f"physics.engine={engine} has no terrain contact (it is MJX's); set "
-                          "physics.terrain_contact=false (the height-query crash check) or physics.engine=mjx")
-    return {"terrain_contact": contact, "touch_tolerance_m": touch_tol, "engine": engine,
-            "batch_size": positive_int(ph.batch_size, "physics.batch_size"),
-            "chunk_rows": max(1, int(round(positive_float(ph.chunk_s, "physics.chunk_s") * row_rate))),
-            "shard": bool(ph.get("shard", True))}
+        raise ConfigError(
+            f"physics.engine={engine} has no terrain contact (it is MJX's); set "
+            "physics.terrain_contact=false (the height-query crash check) or physics.engine=mjx"
+        )
+    return {
+        "terrain_contact": contact,
+        "touch_tolerance_m": touch_tol,
+        "engine": engine,
+        "batch_size": positive_int(ph.batch_size, "physics.batch_size"),
+        "chunk_rows": max(1, int(round(positive_float(ph.chunk_s, "physics.chunk_s") * row_rate))),
+        "shard": bool(ph.get("shard", True)),
+    }
 
 
 def _output(out) -> dict:
@@ -184,6 +203,11 @@ def _output(out) -> dict:
     workers = positive_int(workers, "output.shard_workers") if workers else max(1, min(8, (os.cpu_count() or 1) // 4))
     if out.dir is None or str(out.dir).strip() == "":
         raise ConfigError("output.dir must name a folder")
-    return {"flights_per_shard": fps, "shard_workers": workers, "out_dir": Path(str(out.dir)).expanduser().resolve(),
-            "overwrite": bool(out.overwrite), "progress": bool(out.get("progress", True)),
-            "compression": str(out.compression)}
+    return {
+        "flights_per_shard": fps,
+        "shard_workers": workers,
+        "out_dir": Path(str(out.dir)).expanduser().resolve(),
+        "overwrite": bool(out.overwrite),
+        "progress": bool(out.get("progress", True)),
+        "compression": str(out.compression),
+    }

@@ -17,20 +17,20 @@ Sensor samples are their indices ``*_k`` (stamp = k / rate_hz).
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterator
+from collections.abc import Iterator
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.flights import placement
 from rfodg_jax.core import sharding
 from rfodg_jax.dataset.columns import rows_to_columns
+from rfodg_jax.flights import placement
 from rfodg_jax.job.batches import batch_chunks, batch_slice, batches, physics_of
 from rfodg_jax.job.plan import plan_job
 from rfodg_jax.job.settings import Settings
-from rfodg_jax.sensors.camera import frame_rows
 from rfodg_jax.render import raymarch, stage, texture
+from rfodg_jax.sensors.camera import frame_rows
 
 
 @dataclasses.dataclass
@@ -56,8 +56,9 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
     keys_all = placement.flight_keys(s.seed, job.ids)
     render = s.rendering if frames is None else (frames and s.rendering)
     if render:
-        scene, cam = sharding.replicate((raymarch.make_scene(job.hf, texture.texture_of(job.region)),
-                                         raymarch.camera_for(s.sensors.camera)), mesh)
+        scene, cam = sharding.replicate(
+            (raymarch.make_scene(job.hf, texture.texture_of(job.region)), raymarch.camera_for(s.sensors.camera)), mesh
+        )
         _, looks_all = stage.draw_appearances(s.render.appearance, keys_all)
     every = s.sensors.camera.every_n_rows
     job_batches = batches(s)
@@ -74,12 +75,23 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
                 loc = jnp.asarray(f_rows - r0)
                 p = rows["pos_m"][loc].reshape(-1, 3)
                 q = rows["quat_wxyz"][loc].reshape(-1, 4)
-                fk = stage.frame_keys(jnp.tile(keys, (len(f_rows), 1)), jnp.repeat(jnp.asarray(f_rows // every, jnp.int32), B_dev))
+                fk = stage.frame_keys(
+                    jnp.tile(keys, (len(f_rows), 1)), jnp.repeat(jnp.asarray(f_rows // every, jnp.int32), B_dev)
+                )
                 lk = jax.tree_util.tree_map(lambda v: jnp.tile(v[jnp.asarray(sl)], len(f_rows)), looks_all)
-                out = raymarch.render_frames(s.render, scene, cam, p, q, lk, fk,
-                                             vmap_frames=stage.default_vmap_frames(s.vmap_frames, p.shape[0]))
+                out = raymarch.render_frames(
+                    s.render, scene, cam, p, q, lk, fk, vmap_frames=stage.default_vmap_frames(s.vmap_frames, p.shape[0])
+                )
                 rgb = out["rgb"].reshape(len(f_rows), B_dev, *out["rgb"].shape[1:])
                 if s.render.depth:
                     depth = out["depth"].reshape(len(f_rows), B_dev, *rgb.shape[2:4])
-            yield Chunk(flight_ids=job.ids[sl], valid=np.arange(B_dev) < b1 - b0, row0=r0, n_rows=job.n_rows[sl],
-                        columns=cols, frame_rows=f_rows, frames=rgb, depth=depth)
+            yield Chunk(
+                flight_ids=job.ids[sl],
+                valid=np.arange(B_dev) < b1 - b0,
+                row0=r0,
+                n_rows=job.n_rows[sl],
+                columns=cols,
+                frame_rows=f_rows,
+                frames=rgb,
+                depth=depth,
+            )

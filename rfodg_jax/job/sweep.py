@@ -24,8 +24,8 @@ import pyarrow.parquet as pq
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from rfodg_jax.dataset.atomic import atomic_path, write_json_atomic
 from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.dataset.atomic import atomic_path, write_json_atomic
 
 log = logging.getLogger("rfodg_jax")
 INDEX_JSON = "sweep_index.json"
@@ -48,10 +48,16 @@ def prepare_job(cfg: DictConfig, hydra_cfg) -> dict:
         if not _overridden(task, "trajectory.first_flight_id"):
             n = int(cfg.trajectory.num_flights)
             if n > stride:
-                raise ConfigError(f"a sweep job of {n} flights needs output.sweep_flight_id_stride ≥ {n} (it is {stride})")
+                raise ConfigError(
+                    f"a sweep job of {n} flights needs output.sweep_flight_id_stride ≥ {n} (it is {stride})"
+                )
             cfg.trajectory.first_flight_id = int(cfg.trajectory.get("first_flight_id", 0)) + num * stride
-    return {"job_num": num, "sweep_dir": str(Path(hydra_cfg.sweep.dir).resolve()), "overrides": task,
-            "launcher": OmegaConf.select(hydra_cfg, "launcher._target_")}
+    return {
+        "job_num": num,
+        "sweep_dir": str(Path(hydra_cfg.sweep.dir).resolve()),
+        "overrides": task,
+        "launcher": OmegaConf.select(hydra_cfg, "launcher._target_"),
+    }
 
 
 def _job_records(sweep_dir: Path):
@@ -76,22 +82,57 @@ def write_index(sweep_dir) -> Path:
             rel = os.path.relpath(folder, sweep_dir)
             fl = m.get("flights", [])
             summ = m.get("summary", {})
-            jobs.append({"job_num": m["sweep"]["job_num"], "dataset": rel, "overrides": m["sweep"]["overrides"],
-                         "complete": bool(m.get("complete")), "fingerprint": m.get("fingerprint"), "seed": m.get("seed"),
-                         "flights": len(fl), "rows": summ.get("rows"), "frames": summ.get("frames"),
-                         "flight_ids": [fl[0]["flight_id"], fl[-1]["flight_id"]] if fl else None})
+            jobs.append(
+                {
+                    "job_num": m["sweep"]["job_num"],
+                    "dataset": rel,
+                    "overrides": m["sweep"]["overrides"],
+                    "complete": bool(m.get("complete")),
+                    "fingerprint": m.get("fingerprint"),
+                    "seed": m.get("seed"),
+                    "flights": len(fl),
+                    "rows": summ.get("rows"),
+                    "frames": summ.get("frames"),
+                    "flight_ids": [fl[0]["flight_id"], fl[-1]["flight_id"]] if fl else None,
+                }
+            )
             for f in fl:
-                rows.append({"job_num": m["sweep"]["job_num"], "dataset": rel, "flight_id": f["flight_id"],
-                             "type": f.get("type"), "shard": f.get("shard"), "rows": f.get("rows"),
-                             "frames": f.get("frames"), "crashed": f.get("crashed"), "complete": bool(m.get("complete"))})
+                rows.append(
+                    {
+                        "job_num": m["sweep"]["job_num"],
+                        "dataset": rel,
+                        "flight_id": f["flight_id"],
+                        "type": f.get("type"),
+                        "shard": f.get("shard"),
+                        "rows": f.get("rows"),
+                        "frames": f.get("frames"),
+                        "crashed": f.get("crashed"),
+                        "complete": bool(m.get("complete")),
+                    }
+                )
         jobs.sort(key=lambda j: j["job_num"])
         ids = [r["flight_id"] for r in rows]
-        index = {"sweep_dir": str(sweep_dir), "jobs": jobs, "datasets_complete": sum(j["complete"] for j in jobs),
-                 "flights": len(rows), "flight_ids_unique": len(ids) == len(set(ids))}
+        index = {
+            "sweep_dir": str(sweep_dir),
+            "jobs": jobs,
+            "datasets_complete": sum(j["complete"] for j in jobs),
+            "flights": len(rows),
+            "flight_ids_unique": len(ids) == len(set(ids)),
+        }
         write_json_atomic(sweep_dir / INDEX_JSON, index)
-        schema = pa.schema([("job_num", pa.int64()), ("dataset", pa.string()), ("flight_id", pa.int64()),
-                            ("type", pa.string()), ("shard", pa.string()), ("rows", pa.int64()), ("frames", pa.int64()),
-                            ("crashed", pa.bool_()), ("complete", pa.bool_())])
+        schema = pa.schema(
+            [
+                ("job_num", pa.int64()),
+                ("dataset", pa.string()),
+                ("flight_id", pa.int64()),
+                ("type", pa.string()),
+                ("shard", pa.string()),
+                ("rows", pa.int64()),
+                ("frames", pa.int64()),
+                ("crashed", pa.bool_()),
+                ("complete", pa.bool_()),
+            ]
+        )
         with atomic_path(sweep_dir / INDEX_PARQUET) as tmp:
             pq.write_table(pa.Table.from_pylist(rows, schema=schema), tmp)
     return sweep_dir / INDEX_JSON
@@ -103,5 +144,10 @@ class IndexCallback(Callback):
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         p = write_index(config.hydra.sweep.dir)
         idx = json.loads(p.read_text())
-        log.info("sweep index: %s (%d of %d datasets complete, %d flights)", p, idx["datasets_complete"],
-                 len(idx["jobs"]), idx["flights"])
+        log.info(
+            "sweep index: %s (%d of %d datasets complete, %d flights)",
+            p,
+            idx["datasets_complete"],
+            len(idx["jobs"]),
+            idx["flights"],
+        )

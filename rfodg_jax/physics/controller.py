@@ -18,8 +18,8 @@ from rfodg_jax.core.constants import GRAVITY_MPS2
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.math3d import quat_to_rot, vee
 from rfodg_jax.core.pytree import pytree_dataclass
-from rfodg_jax.physics.vehicle import QuadrotorParams
 from rfodg_jax.flights.parametric import Reference
+from rfodg_jax.physics.vehicle import QuadrotorParams
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +32,7 @@ class ControllerConfig:
     yaw_damping: float = 1.0
 
     @classmethod
-    def from_cfg(cls, c) -> "ControllerConfig":
+    def from_cfg(cls, c) -> ControllerConfig:
         out = cls(**{f.name: float(c[f.name]) for f in dataclasses.fields(cls) if f.name in c})
         for f in dataclasses.fields(cls):
             v = getattr(out, f.name)
@@ -57,12 +57,16 @@ def make_params(vehicle: QuadrotorParams, cfg: ControllerConfig) -> ControllerPa
     m, J = vehicle.mass_kg, np.asarray(vehicle.inertia_kgm2)
     wa = np.array([cfg.attitude_freq_radps, cfg.attitude_freq_radps, cfg.yaw_freq_radps])
     za = np.array([cfg.attitude_damping, cfg.attitude_damping, cfg.yaw_damping])
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
     return ControllerParams(
-        mass_kg=f32(m), inertia_kgm2=f32(J),
-        kx=f32(m * cfg.position_freq_radps**2), kv=f32(2 * cfg.position_damping * cfg.position_freq_radps * m),
-        kR=f32(J * wa**2), kW=f32(2 * za * wa * J),
-        alloc_inv=f32(np.linalg.inv(vehicle.allocation())), max_thrust_n=f32(vehicle.max_thrust_per_rotor_n),
+        mass_kg=f32(m),
+        inertia_kgm2=f32(J),
+        kx=f32(m * cfg.position_freq_radps**2),
+        kv=f32(2 * cfg.position_damping * cfg.position_freq_radps * m),
+        kR=f32(J * wa**2),
+        kW=f32(2 * za * wa * J),
+        alloc_inv=f32(np.linalg.inv(vehicle.allocation())),
+        max_thrust_n=f32(vehicle.max_thrust_per_rotor_n),
     )
 
 

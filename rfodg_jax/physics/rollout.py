@@ -95,15 +95,15 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sc: StepConfig, tr
     u = jnp.where(state.crashed, 0.0, u)
     wind_state, wind_w = state.wind, jnp.zeros(3, jnp.float32)
     if wind_cfg.enabled:  # the air-relative velocity's drag, as an applied force at the CoM (world frame)
-        wind_state, wind_w = wind_mod.step(wind_cfg, state.wind, step_index, dt, t, d.qpos[0:3], d.qvel[0:3],
-                                           height_at(hf, d.qpos[0], d.qpos[1]))
+        wind_state, wind_w = wind_mod.step(
+            wind_cfg, state.wind, step_index, dt, t, d.qpos[0:3], d.qvel[0:3], height_at(hf, d.qpos[0], d.qpos[1])
+        )
         force = jnp.where(state.crashed, 0.0, wind_mod.drag_force_w(wind_cfg, d.qvel[0:3], wind_w))
         d = d.replace(xfrc_applied=d.xfrc_applied.at[1, 0:3].set(force))
     new = engine.step(model, d.replace(ctrl=u))
     qacc = new.qacc  # accelerations at t, from the forward dynamics the step integrated
     if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
-        new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos),
-                          qvel=jnp.where(state.crashed, 0.0, new.qvel))
+        new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos), qvel=jnp.where(state.crashed, 0.0, new.qvel))
         qacc = jnp.where(state.crashed, 0.0, qacc)
     ground = height_at(hf, new.qpos[0], new.qpos[1])
     touch = new.qpos[2] - sc.collision_radius_m <= ground + sc.touch_tolerance_m
@@ -111,8 +111,18 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sc: StepConfig, tr
     if not terrain_contact:
         new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
     crash_time = jnp.where(newly, t + dt, state.crash_time_s)
-    sensors = suite.step(sc.sensors, hf, state.sensors, step_index, d.qpos, d.qvel, new.qpos, new.qvel, qacc,
-                         wind_w if wind_cfg.enabled else None)
+    sensors = suite.step(
+        sc.sensors,
+        hf,
+        state.sensors,
+        step_index,
+        d.qpos,
+        d.qvel,
+        new.qpos,
+        new.qvel,
+        qacc,
+        wind_w if wind_cfg.enabled else None,
+    )
 
     R = quat_to_rot(d.qpos[3:7])
     row = {

@@ -36,12 +36,16 @@ class QuadrotorParams:
     body_half_size_m: tuple = (0.12, 0.12, 0.04)  # visual box only
 
     @classmethod
-    def from_cfg(cls, v) -> "QuadrotorParams":
+    def from_cfg(cls, v) -> QuadrotorParams:
         p = cls(
-            mass_kg=float(v.mass_kg), inertia_kgm2=tuple(float(x) for x in v.inertia_kgm2),
-            arm_length_m=float(v.arm_length_m), max_thrust_per_rotor_n=float(v.max_thrust_per_rotor_n),
-            yaw_moment_coeff_m=float(v.yaw_moment_coeff_m), motor_time_constant_s=float(v.motor_time_constant_s),
-            collision_radius_m=float(v.collision_radius_m), body_half_size_m=tuple(float(x) for x in v.body_half_size_m),
+            mass_kg=float(v.mass_kg),
+            inertia_kgm2=tuple(float(x) for x in v.inertia_kgm2),
+            arm_length_m=float(v.arm_length_m),
+            max_thrust_per_rotor_n=float(v.max_thrust_per_rotor_n),
+            yaw_moment_coeff_m=float(v.yaw_moment_coeff_m),
+            motor_time_constant_s=float(v.motor_time_constant_s),
+            collision_radius_m=float(v.collision_radius_m),
+            body_half_size_m=tuple(float(x) for x in v.body_half_size_m),
         )
         for name in ("mass_kg", "arm_length_m", "max_thrust_per_rotor_n", "yaw_moment_coeff_m", "collision_radius_m"):
             val = getattr(p, name)
@@ -87,8 +91,13 @@ class HfieldGeometry:
         span = zmax - zmin
         data = (z - zmin) / span if span > 0 else np.zeros_like(z)
         rx, ry = (ncol - 1) * dx_m / 2, (nrow - 1) * dy_m / 2
-        return cls(nrow, ncol, (rx, ry, span if span > 0 else 1.0, base_m), (x0_m + rx, y0_m + ry, zmin),
-                   data.astype(np.float32))
+        return cls(
+            nrow,
+            ncol,
+            (rx, ry, span if span > 0 else 1.0, base_m),
+            (x0_m + rx, y0_m + ry, zmin),
+            data.astype(np.float32),
+        )
 
 
 def mjcf(params: QuadrotorParams, hfield: HfieldGeometry, timestep_s: float, terrain_contact: bool) -> str:
@@ -101,8 +110,10 @@ def mjcf(params: QuadrotorParams, hfield: HfieldGeometry, timestep_s: float, ter
         gear = f"0 0 1 0 0 {s * params.yaw_moment_coeff_m:.6f}"
         rng = f'ctrllimited="true" ctrlrange="0 {params.max_thrust_per_rotor_n}"'
         if params.motor_time_constant_s > 0:
-            actuators.append(f'<general name="motor{i}" site="rotor{i}" gear="{gear}" {rng} dyntype="filterexact" '
-                             f'dynprm="{params.motor_time_constant_s}" gaintype="fixed" gainprm="1" biastype="none"/>')
+            actuators.append(
+                f'<general name="motor{i}" site="rotor{i}" gear="{gear}" {rng} dyntype="filterexact" '
+                f'dynprm="{params.motor_time_constant_s}" gaintype="fixed" gainprm="1" biastype="none"/>'
+            )
         else:
             actuators.append(f'<motor name="motor{i}" site="rotor{i}" gear="{gear}" {rng}/>')
     hs = " ".join(f"{v:.6f}" for v in hfield.size)

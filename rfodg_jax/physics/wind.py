@@ -60,7 +60,7 @@ class WindConfig:
     drag_quadratic_n_per_mps2: float = 0.03
 
     @classmethod
-    def from_cfg(cls, c) -> "WindConfig":
+    def from_cfg(cls, c) -> WindConfig:
         if c is None or not bool(c.get("enabled", False)):
             return cls()
 
@@ -75,15 +75,33 @@ class WindConfig:
             raise ConfigError(f"environment.wind.profile must be one of {PROFILES}, got {prof!r}")
         if turb not in W20_MPS:
             raise ConfigError(f"environment.wind.turbulence must be one of {tuple(W20_MPS)}, got {turb!r}")
-        return cls(True, rng("speed_mps"), rng("direction_deg", -720.0), prof, num("reference_height_m", True),
-                   num("roughness_m", True), num("power_exponent"), turb, rng("turbulence_scale"), num("gusts_per_min"),
-                   rng("gust_amplitude_mps"), rng("gust_duration_s", 1e-3), num("drag_linear_n_per_mps"),
-                   num("drag_quadratic_n_per_mps2"))
+        return cls(
+            True,
+            rng("speed_mps"),
+            rng("direction_deg", -720.0),
+            prof,
+            num("reference_height_m", True),
+            num("roughness_m", True),
+            num("power_exponent"),
+            turb,
+            rng("turbulence_scale"),
+            num("gusts_per_min"),
+            rng("gust_amplitude_mps"),
+            rng("gust_duration_s", 1e-3),
+            num("drag_linear_n_per_mps"),
+            num("drag_quadratic_n_per_mps2"),
+        )
 
     def manifest(self) -> dict:
         d = dataclasses.asdict(self)
-        d.update({"direction_convention": "from, clockwise from north", "turbulence_model": "Dryden, MIL-F-8785C low altitude",
-                  "w20_mps": W20_MPS[self.turbulence], "drag": "F = -(c_lin + c_quad |v_rel|) v_rel, world frame, at the CoM"})
+        d.update(
+            {
+                "direction_convention": "from, clockwise from north",
+                "turbulence_model": "Dryden, MIL-F-8785C low altitude",
+                "w20_mps": W20_MPS[self.turbulence],
+                "drag": "F = -(c_lin + c_quad |v_rel|) v_rel, world frame, at the CoM",
+            }
+        )
         return d
 
 
@@ -109,7 +127,7 @@ class WindState:
 
 def draw(cfg: WindConfig, key) -> WindState:
     ks = jax.random.split(key, 8)
-    u = lambda k, lohi, shape=(): jax.random.uniform(k, shape, jnp.float32, lohi[0], lohi[1])  # noqa: E731
+    u = lambda k, lohi, shape=(): jax.random.uniform(k, shape, jnp.float32, lohi[0], lohi[1])
     rate_per_s = cfg.gusts_per_min / 60.0
     if rate_per_s > 0:
         gaps = jax.random.exponential(ks[3], (N_GUSTS,), jnp.float32) / rate_per_s
@@ -119,8 +137,15 @@ def draw(cfg: WindConfig, key) -> WindState:
     az = jax.random.uniform(ks[6], (N_GUSTS,), jnp.float32, 0.0, 2 * jnp.pi)
     el = jax.random.uniform(ks[7], (N_GUSTS,), jnp.float32, -0.35, 0.35)
     gdir = jnp.stack([jnp.cos(el) * jnp.sin(az), jnp.cos(el) * jnp.cos(az), jnp.sin(el)], -1)
-    p = WindParams(u(ks[0], cfg.speed_mps), jnp.deg2rad(u(ks[1], cfg.direction_deg)), u(ks[2], cfg.turbulence_scale),
-                   t0, u(ks[4], cfg.gust_duration_s, (N_GUSTS,)), u(ks[5], cfg.gust_amplitude_mps, (N_GUSTS,)), gdir)
+    p = WindParams(
+        u(ks[0], cfg.speed_mps),
+        jnp.deg2rad(u(ks[1], cfg.direction_deg)),
+        u(ks[2], cfg.turbulence_scale),
+        t0,
+        u(ks[4], cfg.gust_duration_s, (N_GUSTS,)),
+        u(ks[5], cfg.gust_amplitude_mps, (N_GUSTS,)),
+        gdir,
+    )
     return WindState(p, _stationary(cfg, p, jax.random.fold_in(key, 0x5747)), jax.random.fold_in(key, 0x70B))
 
 
@@ -163,8 +188,8 @@ def dryden_scales(cfg: WindConfig, agl_m):
     h = jnp.clip(agl_m / FT, 10.0, 1000.0)
     base = 0.177 + 0.000823 * h
     sw = 0.1 * W20_MPS[cfg.turbulence]
-    su = sw / base ** 0.4
-    lu = h / base ** 1.2 * FT
+    su = sw / base**0.4
+    lu = h / base**1.2 * FT
     return jnp.stack([su, su, sw]), jnp.stack([lu, lu, h * FT])
 
 
@@ -172,7 +197,7 @@ def turbulence_step(turb, eta, dt_s, airspeed_mps, L_m):
     """Advance the unit-variance filter states by dt_s with standard normal eta (5,)."""
     T = L_m / jnp.maximum(airspeed_mps, 1.0)  # (3,) time constants
     a_u = jnp.exp(-dt_s / T[0])
-    u = a_u * turb[0] + jnp.sqrt(1.0 - a_u ** 2) * eta[0]
+    u = a_u * turb[0] + jnp.sqrt(1.0 - a_u**2) * eta[0]
 
     def second(x1, x2, T, e):  # white noise (unit intensity) through two first-order lags, Euler
         x1n = x1 + dt_s / T * (-x1) + jnp.sqrt(dt_s) / T * e
@@ -229,9 +254,14 @@ def record(p: WindParams, duration_s: float) -> dict:
 
     t0 = np.asarray(p.gust_t0_s)
     keep = t0 < duration_s
-    return {"speed_mps": float(p.speed_mps), "direction_from_deg": float(np.degrees(p.from_rad)) % 360.0,
-            "turbulence_scale": float(p.turbulence_scale),
-            "gusts": [{"onset_s": float(a), "duration_s": float(b), "amplitude_mps": float(c),
-                       "direction": [float(x) for x in d]}
-                      for a, b, c, d in zip(t0[keep], np.asarray(p.gust_len_s)[keep], np.asarray(p.gust_amp_mps)[keep],
-                                            np.asarray(p.gust_dir)[keep])]}
+    return {
+        "speed_mps": float(p.speed_mps),
+        "direction_from_deg": float(np.degrees(p.from_rad)) % 360.0,
+        "turbulence_scale": float(p.turbulence_scale),
+        "gusts": [
+            {"onset_s": float(a), "duration_s": float(b), "amplitude_mps": float(c), "direction": [float(x) for x in d]}
+            for a, b, c, d in zip(
+                t0[keep], np.asarray(p.gust_len_s)[keep], np.asarray(p.gust_amp_mps)[keep], np.asarray(p.gust_dir)[keep]
+            )
+        ],
+    }

@@ -29,8 +29,14 @@ _PARAMS = {
     "noise": ("sigma",),
 }
 _CHECKS = {
-    "elevation_deg": (1.0, 90.0), "saturation": (0.0, 4.0), "visibility_km": (0.01, 1e6), "gamma": (0.1, 10.0),
-    "sigma": (0.0, 1.0), "azimuth_deg": (-720.0, 720.0), "hue_shift_deg": (-180.0, 180.0), "ev": (-8.0, 8.0),
+    "elevation_deg": (1.0, 90.0),
+    "saturation": (0.0, 4.0),
+    "visibility_km": (0.01, 1e6),
+    "gamma": (0.1, 10.0),
+    "sigma": (0.0, 1.0),
+    "azimuth_deg": (-720.0, 720.0),
+    "hue_shift_deg": (-180.0, 180.0),
+    "ev": (-8.0, 8.0),
 }
 
 
@@ -48,7 +54,7 @@ class AppearanceConfig:
     haze_rgb: tuple = (0.78, 0.80, 0.84)
 
     @classmethod
-    def from_cfg(cls, c) -> "AppearanceConfig":
+    def from_cfg(cls, c) -> AppearanceConfig:
         on, ranges = {}, []
         for comp, params in _PARAMS.items():
             cc = c.get(comp) if c is not None else None
@@ -63,12 +69,16 @@ class AppearanceConfig:
                     raise ConfigError(f"render.appearance.{comp}.{name} must be a range [lo, hi], got {r!r}") from None
                 a, b = _CHECKS[name]
                 if not (a <= lo <= hi <= b):
-                    raise ConfigError(f"render.appearance.{comp}.{name} must satisfy {a} ≤ lo ≤ hi ≤ {b}, got [{lo}, {hi}]")
+                    raise ConfigError(
+                        f"render.appearance.{comp}.{name} must satisfy {a} ≤ lo ≤ hi ≤ {b}, got [{lo}, {hi}]"
+                    )
                 ranges.append((name, (lo, hi)))
         amb = float(c.get("sun", {}).get("ambient", 0.35)) if c is not None else 0.35
         if not 0.0 <= amb <= 1.0:
             raise ConfigError(f"render.appearance.sun.ambient must be in [0, 1], got {amb}")
-        haze_rgb = tuple(float(v) for v in (c.get("haze", {}).get("rgb", cls.haze_rgb) if c is not None else cls.haze_rgb))
+        haze_rgb = tuple(
+            float(v) for v in (c.get("haze", {}).get("rgb", cls.haze_rgb) if c is not None else cls.haze_rgb)
+        )
         if len(haze_rgb) != 3 or not all(0 <= v <= 1 for v in haze_rgb):
             raise ConfigError("render.appearance.haze.rgb must be three values in [0, 1]")
         return cls(**on, ranges=tuple(ranges), sun_ambient=amb, haze_rgb=haze_rgb)
@@ -102,8 +112,16 @@ class Appearance:
     noise_sigma: jnp.ndarray  # σ of Gaussian noise on [0, 1] pixel values
 
 
-_NEUTRAL = {"azimuth_deg": 0.0, "elevation_deg": 90.0, "hue_shift_deg": 0.0, "saturation": 1.0,
-            "visibility_km": math.inf, "ev": 0.0, "gamma": 1.0, "sigma": 0.0}
+_NEUTRAL = {
+    "azimuth_deg": 0.0,
+    "elevation_deg": 90.0,
+    "hue_shift_deg": 0.0,
+    "saturation": 1.0,
+    "visibility_km": math.inf,
+    "ev": 0.0,
+    "gamma": 1.0,
+    "sigma": 0.0,
+}
 
 
 def draw(cfg: AppearanceConfig, key) -> dict:
@@ -117,11 +135,15 @@ def draw(cfg: AppearanceConfig, key) -> dict:
 def to_internal(values: dict) -> Appearance:
     v = {k: values.get(k, jnp.float32(n)) for k, n in _NEUTRAL.items()}
     return Appearance(
-        sun_azimuth_rad=jnp.deg2rad(v["azimuth_deg"]), sun_elevation_rad=jnp.deg2rad(v["elevation_deg"]),
-        hue_shift_rad=jnp.deg2rad(v["hue_shift_deg"]), saturation=jnp.asarray(v["saturation"], jnp.float32),
+        sun_azimuth_rad=jnp.deg2rad(v["azimuth_deg"]),
+        sun_elevation_rad=jnp.deg2rad(v["elevation_deg"]),
+        hue_shift_rad=jnp.deg2rad(v["hue_shift_deg"]),
+        saturation=jnp.asarray(v["saturation"], jnp.float32),
         haze_per_m=3.912 / (jnp.asarray(v["visibility_km"], jnp.float32) * 1000.0),
-        ev=jnp.asarray(v["ev"], jnp.float32), gamma=jnp.asarray(v["gamma"], jnp.float32),
-        noise_sigma=jnp.asarray(v["sigma"], jnp.float32))
+        ev=jnp.asarray(v["ev"], jnp.float32),
+        gamma=jnp.asarray(v["gamma"], jnp.float32),
+        noise_sigma=jnp.asarray(v["sigma"], jnp.float32),
+    )
 
 
 # YIQ: the season shift rotates the chroma plane about the luminance axis and scales it.
@@ -131,7 +153,9 @@ _YIQ2RGB = jnp.linalg.inv(_RGB2YIQ)
 
 def season_shift(a: Appearance, rgb):
     c, s = jnp.cos(a.hue_shift_rad), jnp.sin(a.hue_shift_rad)
-    rot = jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]) * jnp.array([1.0, a.saturation, a.saturation])[:, None]
+    rot = (
+        jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]) * jnp.array([1.0, a.saturation, a.saturation])[:, None]
+    )
     return rgb @ (_YIQ2RGB @ rot @ _RGB2YIQ).T
 
 
@@ -149,7 +173,7 @@ def haze(cfg: AppearanceConfig, a: Appearance, rgb, range_m):
 
 
 def expose(a: Appearance, rgb):
-    return jnp.clip(rgb * 2.0 ** a.ev, 0.0, 1.0) ** (1.0 / a.gamma)
+    return jnp.clip(rgb * 2.0**a.ev, 0.0, 1.0) ** (1.0 / a.gamma)
 
 
 def sensor_noise(a: Appearance, rgb, key):

@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rfodg_jax.dataset.atomic import write_bytes_atomic
 from rfodg_jax.core.errors import OutputError
+from rfodg_jax.dataset.atomic import write_bytes_atomic
 
 
 def write_png_atomic(path: Path, image: np.ndarray, compression: int = 1) -> None:

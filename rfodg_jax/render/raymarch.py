@@ -19,18 +19,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.core.math3d import quat_to_rot
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import Heightfield, height_at, ray_cast, slab_limits
+from rfodg_jax.core.math3d import quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render.texture import Texture, sample_rgb
 
-
 MARCH_MODES = ("auto", "early_exit", "unrolled")
 
 
-def march_form(cfg: "RenderConfig") -> str:
+def march_form(cfg: RenderConfig) -> str:
     """The ray-march loop form (:func:`rfodg_jax.core.heightfield.ray_cast`) for ``render.march``;
     auto: ``early_exit`` on a CPU (a frame's rays stop marching once all have hit), ``unrolled``
     on a GPU (one fused pass per ray; a loop keeps every ray's state in device memory between
@@ -58,7 +57,7 @@ class RenderConfig:
     appearance: app.AppearanceConfig = app.AppearanceConfig()
 
     @classmethod
-    def from_cfg(cls, c) -> "RenderConfig":
+    def from_cfg(cls, c) -> RenderConfig:
         if c is None:
             return cls(enabled=False)
 
@@ -81,12 +80,19 @@ class RenderConfig:
         if len(sky) != 3 or not all(0 <= v <= 1 for v in sky):
             raise ConfigError("render.sky_rgb must be three values in [0, 1]")
         return cls(
-            enabled=bool(c.get("enabled", True)), depth=bool(c.get("depth", False)),
-            depth_scale_m=num("depth_scale_m", 1e-6, 10.0), march_steps=num("march_steps", 8, 100000, int),
-            refine_steps=num("refine_steps", 0, 64, int), march=march, max_depth_m=num("max_depth_m", 1.0, 1e7),
-            sky_rgb=sky, batch_frames=num("batch_frames", 0, 1 << 20, int) if c.get("batch_frames") is not None else 0, png_workers=num("png_workers", 0, 1024, int),
+            enabled=bool(c.get("enabled", True)),
+            depth=bool(c.get("depth", False)),
+            depth_scale_m=num("depth_scale_m", 1e-6, 10.0),
+            march_steps=num("march_steps", 8, 100000, int),
+            refine_steps=num("refine_steps", 0, 64, int),
+            march=march,
+            max_depth_m=num("max_depth_m", 1.0, 1e7),
+            sky_rgb=sky,
+            batch_frames=num("batch_frames", 0, 1 << 20, int) if c.get("batch_frames") is not None else 0,
+            png_workers=num("png_workers", 0, 1024, int),
             png_compression=num("png_compression", 0, 9, int),
-            appearance=app.AppearanceConfig.from_cfg(c.get("appearance")))
+            appearance=app.AppearanceConfig.from_cfg(c.get("appearance")),
+        )
 
     @property
     def depth_limit_m(self) -> float:
@@ -95,13 +101,27 @@ class RenderConfig:
 
     def manifest(self) -> dict:
         return {
-            "enabled": self.enabled, "renderer": "JAX ray-march of the bilinear heightfield, bilinear orthophoto colour",
-            "march_steps": self.march_steps, "refine_steps": self.refine_steps, "march": self.march, "max_depth_m": self.max_depth_m,
-            "sky_rgb": list(self.sky_rgb), "rgb": "8-bit sRGB PNG, 3 channels",
-            "depth": ({"enabled": True, "encoding": "16-bit single-channel PNG (16UC1)", "quantity": "z-depth in the optical frame",
-                       "scale_m": self.depth_scale_m, "unit": "mm" if self.depth_scale_m == 0.001 else f"{self.depth_scale_m} m",
-                       "invalid": 0, "invalid_means": f"no terrain within max_depth_m, or deeper than {self.depth_limit_m:.3f} m"}
-                      if self.depth else {"enabled": False}),
+            "enabled": self.enabled,
+            "renderer": "JAX ray-march of the bilinear heightfield, bilinear orthophoto colour",
+            "march_steps": self.march_steps,
+            "refine_steps": self.refine_steps,
+            "march": self.march,
+            "max_depth_m": self.max_depth_m,
+            "sky_rgb": list(self.sky_rgb),
+            "rgb": "8-bit sRGB PNG, 3 channels",
+            "depth": (
+                {
+                    "enabled": True,
+                    "encoding": "16-bit single-channel PNG (16UC1)",
+                    "quantity": "z-depth in the optical frame",
+                    "scale_m": self.depth_scale_m,
+                    "unit": "mm" if self.depth_scale_m == 0.001 else f"{self.depth_scale_m} m",
+                    "invalid": 0,
+                    "invalid_means": f"no terrain within max_depth_m, or deeper than {self.depth_limit_m:.3f} m",
+                }
+                if self.depth
+                else {"enabled": False}
+            ),
             "appearance": self.appearance.manifest(),
         }
 
@@ -134,8 +154,11 @@ def camera_for(cam_cfg) -> Camera:
     """From a :class:`rfodg_jax.sensors.camera.CameraConfig`."""
     K = np.array(cam_cfg.camera_info()["K"]).reshape(3, 3)
     T = cam_cfg.T_base_optical()
-    return Camera(jnp.asarray(pixel_rays(cam_cfg.width, cam_cfg.height, K, cam_cfg.distortion), jnp.float32),
-                  jnp.asarray(T[:3, :3], jnp.float32), jnp.asarray(T[:3, 3], jnp.float32))
+    return Camera(
+        jnp.asarray(pixel_rays(cam_cfg.width, cam_cfg.height, K, cam_cfg.distortion), jnp.float32),
+        jnp.asarray(T[:3, :3], jnp.float32),
+        jnp.asarray(T[:3, 3], jnp.float32),
+    )
 
 
 @pytree_dataclass
@@ -171,11 +194,16 @@ def make_scene(hf: Heightfield, tex: Texture) -> Scene:
     lo.append(np.full_like(z, z.min()))
     hi.append(np.full_like(z, z.max()))
     # A hair of slack so a ray grazing a highest node still starts above the surface.
-    return Scene(hf, tex, jnp.asarray(np.stack(lo) - 0.01), jnp.asarray(np.stack(hi) + 0.01),
-                 jnp.asarray(hf.bounds_m(), jnp.float32))
+    return Scene(
+        hf,
+        tex,
+        jnp.asarray(np.stack(lo) - 0.01),
+        jnp.asarray(np.stack(hi) + 0.01),
+        jnp.asarray(hf.bounds_m(), jnp.float32),
+    )
 
 
-def local_limits(cfg: "RenderConfig", scene: Scene, o, d):
+def local_limits(cfg: RenderConfig, scene: Scene, o, d):
     """[t_lo, t_hi] of a ray: the stretch that can meet terrain, using the terrain's height range
     within the ray's horizontal reach of the point under the camera (a min/max pyramid), so the
     march samples a few metres of height instead of the whole region's relief."""
@@ -220,8 +248,9 @@ def render_frame(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, lo
 
     def one_ray(d):
         t0, t1 = local_limits(cfg, scene, o, d)
-        return ray_cast(scene.hf, o, d, t0, t1, n_steps=cfg.march_steps, n_refine=cfg.refine_steps,
-                        march=march_form(cfg))
+        return ray_cast(
+            scene.hf, o, d, t0, t1, n_steps=cfg.march_steps, n_refine=cfg.refine_steps, march=march_form(cfg)
+        )
 
     t, ok = jax.vmap(one_ray)(d)
     p = o + jnp.where(ok, t, 0.0)[:, None] * d
@@ -249,8 +278,9 @@ def depth_counts(cfg: RenderConfig, depth_m):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "vmap_frames"))
-def render_frames(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, looks: app.Appearance, keys,
-                  vmap_frames: int = 1):
+def render_frames(
+    cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, looks: app.Appearance, keys, vmap_frames: int = 1
+):
     """A batch of frames: p_w_m (F, 3), q_wxyz (F, 4), looks and keys batched over F.
 
     ``vmap_frames`` frames are rendered side by side at a time (``lax.map`` over groups): a GPU wants
@@ -283,5 +313,3 @@ def frame_key(flight_key, frame_index):
 
 def appearance_key(flight_key):
     return jax.random.fold_in(flight_key, 0xA99E)
-
-

@@ -15,7 +15,7 @@ import numpy as np
 from rfodg_jax.core import sharding
 from rfodg_jax.render import appearance as app
 from rfodg_jax.render.frames import FrameWriter
-from rfodg_jax.render.raymarch import (Camera, RenderConfig, Scene, appearance_key, frame_key, render_frames)
+from rfodg_jax.render.raymarch import Camera, RenderConfig, Scene, appearance_key, frame_key, render_frames
 from rfodg_jax.sensors.camera import CameraConfig, frame_rows, image_names
 
 
@@ -55,8 +55,17 @@ def depth_names(names: list) -> list:
 
 
 class RenderStage:
-    def __init__(self, rcfg: RenderConfig, cam_cfg: CameraConfig, scene: Scene, cam: Camera, writer: FrameWriter,
-                 chunk_frames: int, vmap_frames: int, mesh=None):
+    def __init__(
+        self,
+        rcfg: RenderConfig,
+        cam_cfg: CameraConfig,
+        scene: Scene,
+        cam: Camera,
+        writer: FrameWriter,
+        chunk_frames: int,
+        vmap_frames: int,
+        mesh=None,
+    ):
         self.rcfg, self.cam_cfg, self.writer = rcfg, cam_cfg, writer
         self.chunk, self.vmap = chunk_frames, vmap_frames
         # Frames side by side (vmap) split over the devices like flights; a lax.map over frames
@@ -94,8 +103,15 @@ class RenderStage:
 
         def dispatch(c0):
             sl = np.minimum(np.arange(c0, c0 + C), n - 1)  # pad the last chunk by repeating a frame
-            p, q, lk, k = sharding.shard_flights((jnp.asarray(pos[sl]), jnp.asarray(quat[sl]),
-                                                  jax.tree_util.tree_map(lambda v: v[sl], looks_f), keys[sl]), self.mesh)
+            p, q, lk, k = sharding.shard_flights(
+                (
+                    jnp.asarray(pos[sl]),
+                    jnp.asarray(quat[sl]),
+                    jax.tree_util.tree_map(lambda v: v[sl], looks_f),
+                    keys[sl],
+                ),
+                self.mesh,
+            )
             return render_frames(self.rcfg, self.scene, self.cam, p, q, lk, k, vmap_frames=self.vmap)
 
         starts = list(range(0, n, C))

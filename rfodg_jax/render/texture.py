@@ -25,7 +25,7 @@ def make_texture(rgb_u8, x_left_m, y_top_m, res_m) -> Texture:
     rgb = np.asarray(rgb_u8)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"texture must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    f32 = lambda v: jnp.asarray(v, jnp.float32)
     return Texture(jnp.asarray(rgb), f32(x_left_m), f32(y_top_m), f32(res_m))
 
 
@@ -43,7 +43,7 @@ def sample_rgb(tex: Texture, x_m, y_m):
     i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, w - 2)
     j0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, h - 2)
     fu, fv = u - i0, v - j0
-    c = lambda j, i: tex.rgb[j, i].astype(jnp.float32)  # noqa: E731
+    c = lambda j, i: tex.rgb[j, i].astype(jnp.float32)
     top = c(j0, i0) * (1 - fu) + c(j0, i0 + 1) * fu
     bottom = c(j0 + 1, i0) * (1 - fu) + c(j0 + 1, i0 + 1) * fu
     return (top * (1 - fv) + bottom * fv) / 255.0

@@ -18,8 +18,15 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.core.constants import (ISA_G0_MPS2, ISA_LAPSE_K_PER_M, ISA_M_AIR_KG_PER_MOL, ISA_P0_PA,
-                                      ISA_R_AIR_J_PER_KG_K, ISA_R_GAS_J_PER_MOL_K, ISA_T0_K)
+from rfodg_jax.core.constants import (
+    ISA_G0_MPS2,
+    ISA_LAPSE_K_PER_M,
+    ISA_M_AIR_KG_PER_MOL,
+    ISA_P0_PA,
+    ISA_R_AIR_J_PER_KG_K,
+    ISA_R_GAS_J_PER_MOL_K,
+    ISA_T0_K,
+)
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
@@ -52,7 +59,7 @@ class BaroConfig:
     dynamic_pressure_coefficient: float = 0.0
 
     @classmethod
-    def from_cfg(cls, c) -> "BaroConfig":
+    def from_cfg(cls, c) -> BaroConfig:
         s, d = float(c.altitude_noise_sigma_m), float(c.drift_pa_per_sqrt_s)
         if not (math.isfinite(s) and s >= 0):
             raise ConfigError(f"sensors.baro.altitude_noise_sigma_m must be ≥ 0, got {s}")
@@ -64,15 +71,22 @@ class BaroConfig:
         cp = float(c.get("dynamic_pressure_coefficient", 0.0))
         if not (math.isfinite(cp) and -2.0 <= cp <= 2.0):
             raise ConfigError(f"sensors.baro.dynamic_pressure_coefficient must be in [-2, 2], got {cp}")
-        return cls(float(c.rate_hz), bool(c.noise), s, d, dt, p, DropoutConfig.from_cfg(c.get("dropout"), "sensors.baro"), cp)
+        return cls(
+            float(c.rate_hz), bool(c.noise), s, d, dt, p, DropoutConfig.from_cfg(c.get("dropout"), "sensors.baro"), cp
+        )
 
     def manifest(self) -> dict:
-        return {"rate_hz": self.rate_hz, "noise": self.noise, "altitude_noise_sigma_m": self.altitude_noise_sigma_m,
-                "drift_pa_per_sqrt_s": self.drift_pa_per_sqrt_s, "temperature_offset_k": self.temperature_offset_k,
-                "sea_level_pressure_pa": self.sea_level_pressure_pa,
-                "dynamic_pressure_coefficient": self.dynamic_pressure_coefficient,
-                "altitude_model": "ISA pressure altitude (p0 = 101325 Pa, T0 = 288.15 K, L = 0.0065 K/m)",
-                "dropout": dataclasses.asdict(self.dropout)}
+        return {
+            "rate_hz": self.rate_hz,
+            "noise": self.noise,
+            "altitude_noise_sigma_m": self.altitude_noise_sigma_m,
+            "drift_pa_per_sqrt_s": self.drift_pa_per_sqrt_s,
+            "temperature_offset_k": self.temperature_offset_k,
+            "sea_level_pressure_pa": self.sea_level_pressure_pa,
+            "dynamic_pressure_coefficient": self.dynamic_pressure_coefficient,
+            "altitude_model": "ISA pressure altitude (p0 = 101325 Pa, T0 = 288.15 K, L = 0.0065 K/m)",
+            "dropout": dataclasses.asdict(self.dropout),
+        }
 
 
 @pytree_dataclass

@@ -34,7 +34,7 @@ class CameraConfig:
     mount: Mount
 
     @classmethod
-    def from_cfg(cls, c, row_rate_hz: float) -> "CameraConfig":
+    def from_cfg(cls, c, row_rate_hz: float) -> CameraConfig:
         enabled = bool(c.get("enabled", True))
         n, rate = c.get("every_n_rows"), c.get("rate_hz")
         if (n is None) == (rate is None):
@@ -45,8 +45,10 @@ class CameraConfig:
                 raise ConfigError(f"sensors.camera.rate_hz must be > 0, got {rate}")
             ratio = row_rate_hz / rate
             if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-                raise ConfigError(f"sensors.camera.rate_hz ({rate}) must divide output.row_rate_hz ({row_rate_hz}) "
-                                  "so every frame sits on a row")
+                raise ConfigError(
+                    f"sensors.camera.rate_hz ({rate}) must divide output.row_rate_hz ({row_rate_hz}) "
+                    "so every frame sits on a row"
+                )
             n = int(round(ratio))
         if not isinstance(n, int) or n < 1:
             raise ConfigError(f"sensors.camera.every_n_rows must be a positive integer, got {n!r}")
@@ -70,13 +72,25 @@ class CameraConfig:
         """ROS sensor_msgs/CameraInfo fields."""
         K = [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
         P = [self.fx, 0.0, self.cx, 0.0, 0.0, self.fy, self.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-        return {"width": self.width, "height": self.height, "K": K, "D": list(self.distortion),
-                "distortion_model": "plumb_bob", "R": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], "P": P}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "K": K,
+            "D": list(self.distortion),
+            "distortion_model": "plumb_bob",
+            "R": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+            "P": P,
+        }
 
     def manifest(self, row_rate_hz: float) -> dict:
-        return {"enabled": self.enabled, "rate_hz": row_rate_hz / self.every_n_rows, "every_n_rows": self.every_n_rows,
-                "frame": "camera_optical_frame (x right, y down, z forward)", "camera_info": self.camera_info(),
-                "image_name": "data_recordings/flight_NNNNNN/frame_NNNNNN.png (frame number = row // every_n_rows)"}
+        return {
+            "enabled": self.enabled,
+            "rate_hz": row_rate_hz / self.every_n_rows,
+            "every_n_rows": self.every_n_rows,
+            "frame": "camera_optical_frame (x right, y down, z forward)",
+            "camera_info": self.camera_info(),
+            "image_name": "data_recordings/flight_NNNNNN/frame_NNNNNN.png (frame number = row // every_n_rows)",
+        }
 
 
 def frame_rows(cfg: CameraConfig, n_rows: int, row0: int = 0) -> np.ndarray:
@@ -89,5 +103,3 @@ def frame_rows(cfg: CameraConfig, n_rows: int, row0: int = 0) -> np.ndarray:
 
 def image_names(flight_id: int, frames: np.ndarray) -> list:
     return [f"data_recordings/flight_{flight_id:06d}/frame_{int(k):06d}.png" for k in frames]
-
-

@@ -22,7 +22,7 @@ class DropoutConfig:
     duration_s: tuple = (1.0, 5.0)
 
     @classmethod
-    def from_cfg(cls, c, where: str) -> "DropoutConfig":
+    def from_cfg(cls, c, where: str) -> DropoutConfig:
         if c is None:
             return cls()
         rate = float(c.get("rate_per_s", 0.0))

@@ -35,9 +35,10 @@ class GpsConfig:
     dropout: DropoutConfig
 
     @classmethod
-    def from_cfg(cls, c) -> "GpsConfig":
-        h, v, f, tau = (float(c[k]) for k in ("horizontal_sigma_m", "vertical_sigma_m", "correlated_fraction",
-                                                "correlation_time_s"))
+    def from_cfg(cls, c) -> GpsConfig:
+        h, v, f, tau = (
+            float(c[k]) for k in ("horizontal_sigma_m", "vertical_sigma_m", "correlated_fraction", "correlation_time_s")
+        )
         for k, x in (("horizontal_sigma_m", h), ("vertical_sigma_m", v)):
             if not (math.isfinite(x) and x >= 0):
                 raise ConfigError(f"sensors.gps.{k} must be ≥ 0, got {x}")
@@ -45,8 +46,16 @@ class GpsConfig:
             raise ConfigError(f"sensors.gps.correlated_fraction must be in [0, 1], got {f}")
         if not (math.isfinite(tau) and tau > 0):
             raise ConfigError(f"sensors.gps.correlation_time_s must be > 0, got {tau}")
-        return cls(float(c.rate_hz), bool(c.noise), h, v, f, tau, Mount.from_cfg(c.mount, "gps_link", "sensors.gps"),
-                   DropoutConfig.from_cfg(c.get("dropout"), "sensors.gps"))
+        return cls(
+            float(c.rate_hz),
+            bool(c.noise),
+            h,
+            v,
+            f,
+            tau,
+            Mount.from_cfg(c.mount, "gps_link", "sensors.gps"),
+            DropoutConfig.from_cfg(c.get("dropout"), "sensors.gps"),
+        )
 
     def sigmas(self):
         """(σ_gm, σ_white) per axis (east, north, up)."""
@@ -54,11 +63,18 @@ class GpsConfig:
         return s * math.sqrt(self.correlated_fraction), s * math.sqrt(1.0 - self.correlated_fraction)
 
     def manifest(self) -> dict:
-        return {"rate_hz": self.rate_hz, "noise": self.noise, "horizontal_sigma_m": self.horizontal_sigma_m,
-                "horizontal_sigma_is": "per axis (east, north)", "vertical_sigma_m": self.vertical_sigma_m,
-                "correlated_fraction": self.correlated_fraction, "correlation_time_s": self.correlation_time_s,
-                "model": "white + first-order Gauss-Markov, stationary", "datum": "WGS84 lat/lon, altitude AMSL",
-                "dropout": dataclasses.asdict(self.dropout)}
+        return {
+            "rate_hz": self.rate_hz,
+            "noise": self.noise,
+            "horizontal_sigma_m": self.horizontal_sigma_m,
+            "horizontal_sigma_is": "per axis (east, north)",
+            "vertical_sigma_m": self.vertical_sigma_m,
+            "correlated_fraction": self.correlated_fraction,
+            "correlation_time_s": self.correlation_time_s,
+            "model": "white + first-order Gauss-Markov, stationary",
+            "datum": "WGS84 lat/lon, altitude AMSL",
+            "dropout": dataclasses.asdict(self.dropout),
+        }
 
 
 @pytree_dataclass

@@ -38,21 +38,36 @@ class ImuConfig:
     dropout: DropoutConfig
 
     @classmethod
-    def from_cfg(cls, c) -> "ImuConfig":
-        vals = {f: float(c[f]) for f in ("accel_noise_sigma_mps2", "gyro_noise_sigma_radps",
-                                         "accel_bias_turn_on_sigma_mps2", "gyro_bias_turn_on_sigma_radps",
-                                         "accel_bias_random_walk_mps2_per_sqrt_s",
-                                         "gyro_bias_random_walk_radps_per_sqrt_s")}
+    def from_cfg(cls, c) -> ImuConfig:
+        vals = {
+            f: float(c[f])
+            for f in (
+                "accel_noise_sigma_mps2",
+                "gyro_noise_sigma_radps",
+                "accel_bias_turn_on_sigma_mps2",
+                "gyro_bias_turn_on_sigma_radps",
+                "accel_bias_random_walk_mps2_per_sqrt_s",
+                "gyro_bias_random_walk_radps_per_sqrt_s",
+            )
+        }
         for k, v in vals.items():
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"sensors.imu.{k} must be ≥ 0, got {v}")
-        return cls(float(c.rate_hz), bool(c.noise), **vals, mount=Mount.from_cfg(c.mount, "imu_link", "sensors.imu"),
-                   dropout=DropoutConfig.from_cfg(c.get("dropout"), "sensors.imu"))
+        return cls(
+            float(c.rate_hz),
+            bool(c.noise),
+            **vals,
+            mount=Mount.from_cfg(c.mount, "imu_link", "sensors.imu"),
+            dropout=DropoutConfig.from_cfg(c.get("dropout"), "sensors.imu"),
+        )
 
     def manifest(self) -> dict:
         return {
-            "rate_hz": self.rate_hz, "noise": self.noise, "frame": "imu_link (body FLU at the mount)",
-            "accel_noise_sigma_mps2": self.accel_noise_sigma_mps2, "gyro_noise_sigma_radps": self.gyro_noise_sigma_radps,
+            "rate_hz": self.rate_hz,
+            "noise": self.noise,
+            "frame": "imu_link (body FLU at the mount)",
+            "accel_noise_sigma_mps2": self.accel_noise_sigma_mps2,
+            "gyro_noise_sigma_radps": self.gyro_noise_sigma_radps,
             "noise_sigma_is": "per sample at rate_hz",
             "accel_noise_density_mps2_per_sqrt_hz": self.accel_noise_sigma_mps2 / math.sqrt(self.rate_hz),
             "gyro_noise_density_radps_per_sqrt_hz": self.gyro_noise_sigma_radps / math.sqrt(self.rate_hz),
@@ -73,8 +88,10 @@ class ImuState:
 def init(cfg: ImuConfig, key) -> ImuState:
     k1, k2 = jax.random.split(key)
     on = 1.0 if cfg.noise else 0.0
-    return ImuState(on * cfg.accel_bias_turn_on_sigma_mps2 * jax.random.normal(k1, (3,)),
-                    on * cfg.gyro_bias_turn_on_sigma_radps * jax.random.normal(k2, (3,)))
+    return ImuState(
+        on * cfg.accel_bias_turn_on_sigma_mps2 * jax.random.normal(k1, (3,)),
+        on * cfg.gyro_bias_turn_on_sigma_radps * jax.random.normal(k2, (3,)),
+    )
 
 
 def ideal(cfg: ImuConfig, truth: Truth):

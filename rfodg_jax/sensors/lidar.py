@@ -34,22 +34,39 @@ class LidarConfig:
     dropout: DropoutConfig
 
     @classmethod
-    def from_cfg(cls, c) -> "LidarConfig":
+    def from_cfg(cls, c) -> LidarConfig:
         s, lo, hi = float(c.range_noise_sigma_m), float(c.min_range_m), float(c.max_range_m)
         if not (math.isfinite(s) and s >= 0):
             raise ConfigError(f"sensors.lidar.range_noise_sigma_m must be ≥ 0, got {s}")
         if not (0 <= lo < hi and math.isfinite(hi)):
-            raise ConfigError(f"sensors.lidar range limits must satisfy 0 ≤ min_range_m < max_range_m, got [{lo}, {hi}]")
+            raise ConfigError(
+                f"sensors.lidar range limits must satisfy 0 ≤ min_range_m < max_range_m, got [{lo}, {hi}]"
+            )
         steps = int(c.get("march_steps", 128))
         if steps < 8:
             raise ConfigError(f"sensors.lidar.march_steps must be ≥ 8, got {steps}")
-        return cls(float(c.rate_hz), bool(c.noise), s, lo, hi, steps, Mount.from_cfg(c.mount, "lidar_link", "sensors.lidar"),
-                   DropoutConfig.from_cfg(c.get("dropout"), "sensors.lidar"))
+        return cls(
+            float(c.rate_hz),
+            bool(c.noise),
+            s,
+            lo,
+            hi,
+            steps,
+            Mount.from_cfg(c.mount, "lidar_link", "sensors.lidar"),
+            DropoutConfig.from_cfg(c.get("dropout"), "sensors.lidar"),
+        )
 
     def manifest(self) -> dict:
-        return {"rate_hz": self.rate_hz, "noise": self.noise, "range_noise_sigma_m": self.range_noise_sigma_m,
-                "min_range_m": self.min_range_m, "max_range_m": self.max_range_m,
-                "beam": "along lidar_link -z", "no_return": "NaN", "dropout": dataclasses.asdict(self.dropout)}
+        return {
+            "rate_hz": self.rate_hz,
+            "noise": self.noise,
+            "range_noise_sigma_m": self.range_noise_sigma_m,
+            "min_range_m": self.min_range_m,
+            "max_range_m": self.max_range_m,
+            "beam": "along lidar_link -z",
+            "no_return": "NaN",
+            "dropout": dataclasses.asdict(self.dropout),
+        }
 
 
 @pytree_dataclass

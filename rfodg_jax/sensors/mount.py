@@ -19,7 +19,7 @@ class Mount:
     rpy_rad: tuple
 
     @classmethod
-    def from_cfg(cls, c, child: str, where: str, parent: str = "base_link") -> "Mount":
+    def from_cfg(cls, c, child: str, where: str, parent: str = "base_link") -> Mount:
         t = tuple(float(v) for v in c.get("translation_m", (0.0, 0.0, 0.0)))
         r = tuple(float(v) for v in c.get("rpy_rad", (0.0, 0.0, 0.0)))
         if len(t) != 3 or len(r) != 3 or not all(math.isfinite(v) for v in t + r):
@@ -40,5 +40,9 @@ class Mount:
         return T
 
     def tf(self) -> dict:
-        return {"parent": self.parent, "child": self.child, "translation": list(self.translation_m),
-                "rotation_rpy": list(self.rpy_rad)}
+        return {
+            "parent": self.parent,
+            "child": self.child,
+            "translation": list(self.translation_m),
+            "rotation_rpy": list(self.rpy_rad),
+        }

@@ -25,22 +25,26 @@ class Clock:
     d: int
 
     @classmethod
-    def make(cls, rate_hz: float, physics_rate_hz: float, where: str) -> "Clock":
+    def make(cls, rate_hz: float, physics_rate_hz: float, where: str) -> Clock:
         if not (rate_hz > 0):
             raise ConfigError(f"{where}.rate_hz must be > 0, got {rate_hz}")
         if rate_hz > physics_rate_hz + 1e-9:
-            raise ConfigError(f"{where}.rate_hz ({rate_hz}) is above physics.rate_hz ({physics_rate_hz}); "
-                              "raise the physics rate or lower the sensor's")
+            raise ConfigError(
+                f"{where}.rate_hz ({rate_hz}) is above physics.rate_hz ({physics_rate_hz}); "
+                "raise the physics rate or lower the sensor's"
+            )
         ratio = Fraction(physics_rate_hz / rate_hz).limit_denominator(1000)
         if abs(float(ratio) - physics_rate_hz / rate_hz) > 1e-9 * physics_rate_hz / rate_hz:
-            raise ConfigError(f"{where}.rate_hz ({rate_hz}) is not a rational fraction of physics.rate_hz "
-                              f"({physics_rate_hz}) with denominator ≤ 1000")
+            raise ConfigError(
+                f"{where}.rate_hz ({rate_hz}) is not a rational fraction of physics.rate_hz "
+                f"({physics_rate_hz}) with denominator ≤ 1000"
+            )
         return cls(float(rate_hz), ratio.numerator, ratio.denominator)
 
     def sample_in_step(self, step_index):
         """(has_sample, k, alpha) for the physics step [t_i, t_{i+1}) — at most one sample per step."""
         i = step_index.astype(jnp.int32)
-        count = lambda j: (j * self.d + self.n - 1) // self.n  # noqa: E731  samples with stamp < t_j
+        count = lambda j: (j * self.d + self.n - 1) // self.n
         k = count(i)
         has = count(i + 1) > k
         alpha = ((k * self.n) % self.d).astype(jnp.float32) / self.d

@@ -42,9 +42,13 @@ class SuiteConfig:
     clocks: tuple  # Clock per NAMES entry
 
     @classmethod
-    def from_cfg(cls, c, physics_rate_hz: float, row_rate_hz: float) -> "SuiteConfig":
-        parts = {"imu": imu.ImuConfig.from_cfg(c.imu), "gps": gps.GpsConfig.from_cfg(c.gps),
-                 "baro": barometer.BaroConfig.from_cfg(c.baro), "lidar": lidar.LidarConfig.from_cfg(c.lidar)}
+    def from_cfg(cls, c, physics_rate_hz: float, row_rate_hz: float) -> SuiteConfig:
+        parts = {
+            "imu": imu.ImuConfig.from_cfg(c.imu),
+            "gps": gps.GpsConfig.from_cfg(c.gps),
+            "baro": barometer.BaroConfig.from_cfg(c.baro),
+            "lidar": lidar.LidarConfig.from_cfg(c.lidar),
+        }
         clocks = tuple(Clock.make(parts[n].rate_hz, physics_rate_hz, f"sensors.{n}") for n in NAMES)
         return cls(**parts, camera=CameraConfig.from_cfg(c.camera, row_rate_hz), clocks=clocks)
 
@@ -66,8 +70,13 @@ class SuiteConfig:
         cam["T_base_sensor"] = self.camera.T_base_optical().ravel().tolist()
         cam["T_base_sensor_is"] = "base_link → camera_optical_frame"
         out["camera"] = cam
-        tf = [self.imu.mount.tf(), self.gps.mount.tf(), self.lidar.mount.tf(), self.camera.mount.tf(),
-              self.camera.optical_mount.tf()]
+        tf = [
+            self.imu.mount.tf(),
+            self.gps.mount.tf(),
+            self.lidar.mount.tf(),
+            self.camera.mount.tf(),
+            self.camera.optical_mount.tf(),
+        ]
         return out, tf
 
 
@@ -101,8 +110,16 @@ def init(cfg: SuiteConfig, flight_key) -> SuiteState:
         # Explicit dtypes: a weakly typed carry would change type after the first scan and force a
         # second compilation of the whole rollout.
         nan = jnp.full((w,), jnp.nan, jnp.float32)
-        chans[n] = Channel(_MODULES[n].init(cfg.get(n), k_init), nan, jnp.int32(-1), nan, jnp.int32(-1),
-                           jnp.array(False), jnp.array(False), jnp.int32(0))
+        chans[n] = Channel(
+            _MODULES[n].init(cfg.get(n), k_init),
+            nan,
+            jnp.int32(-1),
+            nan,
+            jnp.int32(-1),
+            jnp.array(False),
+            jnp.array(False),
+            jnp.int32(0),
+        )
     return SuiteState(keys, chans)
 
 
@@ -113,8 +130,9 @@ def _sample(cfg: SuiteConfig, name: str, model, key, truth: Truth, hf: Heightfie
     return mod.sample(c, model, key, truth)
 
 
-def step(cfg: SuiteConfig, hf: Heightfield, st: SuiteState, step_index, qpos0, qvel0, qpos1, qvel1, qacc,
-         air_w=None) -> SuiteState:
+def step(
+    cfg: SuiteConfig, hf: Heightfield, st: SuiteState, step_index, qpos0, qvel0, qpos1, qvel1, qacc, air_w=None
+) -> SuiteState:
     """Advance all sensors over the physics step [t_i, t_{i+1}) (t_i = step_index · dt); ``air_w``
     is the wind at the vehicle during the step (world, m/s), None in still air."""
     chans = {}
@@ -147,8 +165,10 @@ def step(cfg: SuiteConfig, hf: Heightfield, st: SuiteState, step_index, qpos0, q
             model=model,
             held=jnp.where(now, value, held),
             held_k=jnp.where(now & ~dropped, k, held_k),
-            pend=jnp.where(later, meas, ch.pend), pend_k=jnp.where(later, k, ch.pend_k),
-            pend_dropped=jnp.where(later, dropped, ch.pend_dropped), has_pend=later,
+            pend=jnp.where(later, meas, ch.pend),
+            pend_k=jnp.where(later, k, ch.pend_k),
+            pend_dropped=jnp.where(later, dropped, ch.pend_dropped),
+            has_pend=later,
             until_k=until_k,
         )
     return SuiteState(st.keys, chans)

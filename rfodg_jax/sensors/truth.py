@@ -29,9 +29,16 @@ def interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha, air_w=None) -> Truth:
     q1 = jnp.where(jnp.dot(q0, q1) < 0, -q1, q1)
     q = (1 - alpha) * q0 + alpha * q1
     q = q / jnp.linalg.norm(q)
-    lerp = lambda a, b: (1 - alpha) * a + alpha * b  # noqa: E731
-    return Truth(lerp(qpos0[0:3], qpos1[0:3]), quat_to_rot(q), lerp(qvel0[0:3], qvel1[0:3]),
-                 lerp(qvel0[3:6], qvel1[3:6]), qacc[0:3], qacc[3:6], air_w)
+    lerp = lambda a, b: (1 - alpha) * a + alpha * b
+    return Truth(
+        lerp(qpos0[0:3], qpos1[0:3]),
+        quat_to_rot(q),
+        lerp(qvel0[0:3], qvel1[0:3]),
+        lerp(qvel0[3:6], qvel1[3:6]),
+        qacc[0:3],
+        qacc[3:6],
+        air_w,
+    )
 
 
 def at_state(qpos, qvel, qacc) -> Truth:

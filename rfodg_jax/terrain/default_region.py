@@ -40,9 +40,13 @@ ORTHO_NAME = "taif_synthetic_ortho_world.tif"
 
 
 def cache_dir(base=None) -> Path:
-    """Where the default region is cached: ``base``, $RFODG_CACHE_DIR, $XDG_CACHE_HOME/rfodg_jax or ~/.cache/rfodg_jax."""
+    """Where the default region is cached: ``base``, $RFODG_CACHE_DIR, $XDG_CACHE_HOME/rfodg_jax or
+    ~/.cache/rfodg_jax."""
     if base is None:
-        base = os.environ.get("RFODG_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rfodg_jax"
+        base = (
+            os.environ.get("RFODG_CACHE_DIR")
+            or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rfodg_jax"
+        )
     return Path(base) / f"default_region_v{VERSION}"
 
 
@@ -136,8 +140,17 @@ def synthetic_dem() -> np.ndarray:
 
 def write_dem(path) -> None:
     z = synthetic_dem()
-    profile = dict(driver="GTiff", width=WIDTH, height=HEIGHT, count=1, dtype="int16", crs="EPSG:4326",
-                   transform=from_origin(LON0, LAT0, PIXEL_DEG, PIXEL_DEG), nodata=NODATA, compress="deflate")
+    profile = dict(
+        driver="GTiff",
+        width=WIDTH,
+        height=HEIGHT,
+        count=1,
+        dtype="int16",
+        crs="EPSG:4326",
+        transform=from_origin(LON0, LAT0, PIXEL_DEG, PIXEL_DEG),
+        nodata=NODATA,
+        compress="deflate",
+    )
     with rasterio.open(path, "w", **profile) as ds:
         ds.write(z, 1)
         ds.update_tags(DESCRIPTION="rfodg-jax synthetic stand-in for the SRTM DEM of the Taif region (paper Table 3)")
@@ -151,7 +164,7 @@ def synthetic_ortho(dem_m: np.ndarray, dem_res_m: float, factor: int) -> np.ndar
     """uint8 RGB (H·factor, W·factor, 3) desert orthophoto for a north-up world DEM."""
     H, W = dem_m.shape[0] * factor, dem_m.shape[1] * factor
     shape = (H, W)
-    up = lambda a: cv2.resize(a.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+    up = lambda a: cv2.resize(a.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
 
     lo, hi = np.percentile(dem_m, [1, 99])
     elev = np.clip((dem_m - lo) / (hi - lo), 0, 1)
@@ -160,8 +173,13 @@ def synthetic_ortho(dem_m: np.ndarray, dem_res_m: float, factor: int) -> np.ndar
     slope = np.clip(np.hypot(gx, gy) / 0.6, 0, 1)
     valley = np.clip((cv2.GaussianBlur(dem_m.astype(np.float32), (0, 0), 6) - dem_m + 15.0) / 30.0, 0, 1)
     fields = {
-        "elev": up(elev), "shade": up(shade), "slope": up(slope), "valley": up(valley),
-        "n1": fbm(101, shape, 380, 3), "n2": fbm(102, shape, 160, 3), "n3": fbm(103, shape, 48, 4),
+        "elev": up(elev),
+        "shade": up(shade),
+        "slope": up(slope),
+        "valley": up(valley),
+        "n1": fbm(101, shape, 380, 3),
+        "n2": fbm(102, shape, 160, 3),
+        "n3": fbm(103, shape, 48, 4),
         "n4": value_noise(104, shape, 7),
     }
     # Scattered rocks and shrubs: random impulses blurred into blobs of 1-4 m.
@@ -187,9 +205,14 @@ def synthetic_ortho(dem_m: np.ndarray, dem_res_m: float, factor: int) -> np.ndar
     names = list(fields)
     for r0 in range(0, H, strip):
         n = min(strip, H - r0)
-        pad = lambda a: a[r0 : r0 + n] if n == strip else np.pad(a[r0:], [(0, strip - n)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
-        out = _composite({k: pad(fields[k]) for k in names}, [pad(b[0]) for b in blobs], pad(grain),
-                         tuple(tuple(map(float, b[1])) for b in blobs), tuple(b[2] for b in blobs))
+        pad = lambda a: a[r0 : r0 + n] if n == strip else np.pad(a[r0:], [(0, strip - n)] + [(0, 0)] * (a.ndim - 1))
+        out = _composite(
+            {k: pad(fields[k]) for k in names},
+            [pad(b[0]) for b in blobs],
+            pad(grain),
+            tuple(tuple(map(float, b[1])) for b in blobs),
+            tuple(b[2] for b in blobs),
+        )
         img[r0 : r0 + n] = np.asarray(out)[:n]
     del fields, blobs, grain
     _draw_tracks_and_buildings(img, up(valley), up(slope), factor)
@@ -221,7 +244,7 @@ def _draw_tracks_and_buildings(img: np.ndarray, valley: np.ndarray, slope: np.nd
     """Dirt tracks along the valleys and small walled compounds on the flats (in place)."""
     H, W = img.shape[:2]
     u = iter(_uniform(401, 2_000_000))
-    nxt = lambda: float(next(u))  # noqa: E731
+    nxt = lambda: float(next(u))
     ok = (valley > 0.45) & (slope < 0.35)
     for _ in range(int(60 * H * W / 5.7e7)):
         x, y = nxt() * W, nxt() * H
@@ -262,7 +285,14 @@ def _draw_tracks_and_buildings(img: np.ndarray, valley: np.ndarray, slope: np.nd
 
 def generate(out_dir) -> None:
     """Write the default DEM and orthophoto into ``out_dir`` (used once, then cached)."""
-    from rfodg_jax.terrain.region import fill_holes, ortho_factor, read_dem_source, resample_dem, world_grid_for, write_geotiff
+    from rfodg_jax.terrain.region import (
+        fill_holes,
+        ortho_factor,
+        read_dem_source,
+        resample_dem,
+        world_grid_for,
+        write_geotiff,
+    )
 
     out_dir = Path(out_dir)
     write_dem(out_dir / DEM_NAME)

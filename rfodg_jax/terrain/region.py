@@ -26,10 +26,10 @@ from rasterio.fill import fillnodata
 from rasterio.transform import Affine
 from rasterio.warp import reproject
 
-from rfodg_jax.dataset.atomic import atomic_path
 from rfodg_jax.core.errors import TerrainError
-from rfodg_jax.terrain.world_frame import WorldFrame, world_frame_for
 from rfodg_jax.core.heightfield import Heightfield, make_heightfield
+from rfodg_jax.dataset.atomic import atomic_path
+from rfodg_jax.terrain.world_frame import WorldFrame, world_frame_for
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +53,7 @@ class WorldGrid:
         """(xmin, ymin, xmax, ymax) of the pixel edges."""
         return (self.x_left_m, self.y_top_m - self.ny * self.res_m, self.x_left_m + self.nx * self.res_m, self.y_top_m)
 
-    def refined(self, factor: int) -> "WorldGrid":
+    def refined(self, factor: int) -> WorldGrid:
         """The grid with each pixel split into factor × factor pixels (same outer edges)."""
         return dataclasses.replace(self, res_m=self.res_m / factor, nx=self.nx * factor, ny=self.ny * factor)
 
@@ -117,7 +117,9 @@ def _open(path, what: str):
         )
     if ds.transform.b != 0 or ds.transform.d != 0:
         ds.close()
-        raise TerrainError(f"{what} file {p} has a rotated geotransform, which is not supported; warp it north-up first")
+        raise TerrainError(
+            f"{what} file {p} has a rotated geotransform, which is not supported; warp it north-up first"
+        )
     return ds
 
 
@@ -145,8 +147,12 @@ def fill_holes(z: np.ndarray):
     n = int(holes.sum())
     if n == 0:
         return z, 0
-    filled = fillnodata(np.where(holes, 0, z).astype(np.float32), mask=(~holes).astype(np.uint8),
-                        max_search_distance=float(max(z.shape)), smoothing_iterations=0)
+    filled = fillnodata(
+        np.where(holes, 0, z).astype(np.float32),
+        mask=(~holes).astype(np.uint8),
+        max_search_distance=float(max(z.shape)),
+        smoothing_iterations=0,
+    )
     return filled.astype(np.float32), n
 
 
@@ -215,9 +221,17 @@ def ortho_factor(dem_res_m: float, ortho_res_m: float) -> int:
 def resample_dem(z_src, crs, transform, grid: WorldGrid) -> np.ndarray:
     """Bilinear resampling of a hole-free source DEM onto the world grid (north-up float32)."""
     out = np.full((grid.ny, grid.nx), np.nan, np.float32)
-    reproject(z_src, out, src_transform=transform, src_crs=crs, src_nodata=np.nan,
-              dst_transform=grid.transform, dst_crs=grid.frame.crs, dst_nodata=np.nan,
-              resampling=Resampling.bilinear)
+    reproject(
+        z_src,
+        out,
+        src_transform=transform,
+        src_crs=crs,
+        src_nodata=np.nan,
+        dst_transform=grid.transform,
+        dst_crs=grid.frame.crs,
+        dst_nodata=np.nan,
+        resampling=Resampling.bilinear,
+    )
     if np.isnan(out).any():
         # Only possible at the very rim for strongly curved footprints; fill like source holes.
         out, _ = fill_holes(out)
@@ -225,8 +239,12 @@ def resample_dem(z_src, crs, transform, grid: WorldGrid) -> np.ndarray:
 
 
 def _same_grid(ds, grid: WorldGrid) -> bool:
-    return (ds.width == grid.nx and ds.height == grid.ny and ds.crs == grid.frame.crs
-            and ds.transform.almost_equals(grid.transform, precision=1e-6))
+    return (
+        ds.width == grid.nx
+        and ds.height == grid.ny
+        and ds.crs == grid.frame.crs
+        and ds.transform.almost_equals(grid.transform, precision=1e-6)
+    )
 
 
 def _valid_mask(ds) -> np.ndarray:
@@ -243,7 +261,9 @@ def read_ortho(path, grid: WorldGrid):
     Returns (rgb uint8 (H, W, 3), coverage fraction, valid mask (H, W) bool, already_on_grid)."""
     with _open(path, "orthophoto") as ds:
         if ds.count < 3:
-            raise TerrainError(f"orthophoto file {path} has {ds.count} band(s); an RGB orthophoto needs 3 (or 4 with alpha)")
+            raise TerrainError(
+                f"orthophoto file {path} has {ds.count} band(s); an RGB orthophoto needs 3 (or 4 with alpha)"
+            )
         if ds.dtypes[0] not in ("uint8", "uint16"):
             raise TerrainError(f"orthophoto file {path} has sample type {ds.dtypes[0]}; expected uint8 or uint16 RGB")
         scale = 1.0 / 257.0 if ds.dtypes[0] == "uint16" else 1.0
@@ -255,11 +275,25 @@ def read_ortho(path, grid: WorldGrid):
             rgb = np.zeros((3, grid.ny, grid.nx), np.float32)
             src_mask = ds.dataset_mask().astype(np.float32)
             for b in range(3):
-                reproject(rasterio.band(ds, b + 1), rgb[b], dst_transform=grid.transform, dst_crs=grid.frame.crs,
-                          resampling=Resampling.bilinear, num_threads=os.cpu_count() or 1)
+                reproject(
+                    rasterio.band(ds, b + 1),
+                    rgb[b],
+                    dst_transform=grid.transform,
+                    dst_crs=grid.frame.crs,
+                    resampling=Resampling.bilinear,
+                    num_threads=os.cpu_count() or 1,
+                )
             valid_f = np.zeros((grid.ny, grid.nx), np.float32)
-            reproject(src_mask, valid_f, src_transform=ds.transform, src_crs=ds.crs, dst_transform=grid.transform,
-                      dst_crs=grid.frame.crs, resampling=Resampling.nearest, dst_nodata=0)
+            reproject(
+                src_mask,
+                valid_f,
+                src_transform=ds.transform,
+                src_crs=ds.crs,
+                dst_transform=grid.transform,
+                dst_crs=grid.frame.crs,
+                resampling=Resampling.nearest,
+                dst_nodata=0,
+            )
             valid = valid_f > 0
             on_grid = False
     rgb = np.moveaxis(rgb, 0, -1)
@@ -275,7 +309,9 @@ def read_ortho(path, grid: WorldGrid):
 # Putting it together
 
 
-def load_region(dem_path, ortho_path=None, resolution_m=None, ortho_resolution_m=1.0, relief_resolution_m=None) -> Region:
+def load_region(
+    dem_path, ortho_path=None, resolution_m=None, ortho_resolution_m=1.0, relief_resolution_m=None
+) -> Region:
     """Load a DEM (and optionally an orthophoto) into the world frame."""
     from rfodg_jax.terrain.relief import shaded_relief
 
@@ -291,8 +327,17 @@ def load_region(dem_path, ortho_path=None, resolution_m=None, ortho_resolution_m
             # Pixels the photo does not cover get the relief texture rather than black.
             relief = shaded_relief(dem, grid.res_m, out_shape=(ogrid.ny, ogrid.nx))
             rgb = np.where(valid[..., None], rgb, relief)
-        return Region(grid, dem, ogrid, rgb, str(dem_path), str(ortho_path), n_filled,
-                      ortho_file=str(ortho_path) if on_grid and coverage == 1.0 else None, ortho_coverage=coverage)
+        return Region(
+            grid,
+            dem,
+            ogrid,
+            rgb,
+            str(dem_path),
+            str(ortho_path),
+            n_filled,
+            ortho_file=str(ortho_path) if on_grid and coverage == 1.0 else None,
+            ortho_coverage=coverage,
+        )
 
     res = grid.res_m if relief_resolution_m is None else relief_resolution_m
     ogrid = grid.refined(ortho_factor(grid.res_m, res))
@@ -310,9 +355,23 @@ def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None):
     Written to a temporary name and renamed, so the file is complete or absent."""
     path = Path(path)
     arr = data[None] if data.ndim == 2 else np.moveaxis(data, -1, 0)
-    profile = dict(driver="GTiff", width=grid.nx, height=grid.ny, count=arr.shape[0], dtype=arr.dtype.name,
-                   crs=grid.frame.crs, transform=grid.transform, nodata=nodata, tiled=True, blockxsize=256,
-                   blockysize=256, compress="deflate", predictor=2, num_threads="all_cpus", bigtiff="if_safer")
+    profile = dict(
+        driver="GTiff",
+        width=grid.nx,
+        height=grid.ny,
+        count=arr.shape[0],
+        dtype=arr.dtype.name,
+        crs=grid.frame.crs,
+        transform=grid.transform,
+        nodata=nodata,
+        tiled=True,
+        blockxsize=256,
+        blockysize=256,
+        compress="deflate",
+        predictor=2,
+        num_threads="all_cpus",
+        bigtiff="if_safer",
+    )
     if arr.shape[0] == 3:
         profile["photometric"] = "RGB"
     with atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as ds:

@@ -12,6 +12,8 @@ next leg during a stop, and is smoothed so its rate stays bounded.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.interpolate import CubicSpline, PPoly, make_interp_spline
 
@@ -83,8 +85,8 @@ def build_path(points_w, holds_s, speeds_mps, max_speed_mps=12.0, max_accel_mps2
 
     if holds[0] > 0:
         hold(P[0], holds[0])
-    for a, b in zip(stops[:-1], stops[1:]):
-        pp, dur, v, acc = _leg(P[a:b + 1], spd[a + 1:b + 1], max_speed_mps, max_accel_mps2)
+    for a, b in itertools.pairwise(stops):
+        pp, dur, v, acc = _leg(P[a : b + 1], spd[a + 1 : b + 1], max_speed_mps, max_accel_mps2)
         vmax, amax = max(vmax, v), max(amax, acc)
         add(pp, dur)
         if b != stops[-1]:
@@ -93,8 +95,15 @@ def build_path(points_w, holds_s, speeds_mps, max_speed_mps=12.0, max_accel_mps2
         hold(P[-1], holds[-1])
     breaks = np.asarray(breaks)
     coef = np.stack(coefs)
-    path = {"breaks_s": breaks, "coef_m": coef, "duration_s": float(breaks[-1]), "peak_speed_mps": vmax,
-            "peak_accel_mps2": amax, "points_w": P, "holds_s": holds}
+    path = {
+        "breaks_s": breaks,
+        "coef_m": coef,
+        "duration_s": float(breaks[-1]),
+        "peak_speed_mps": vmax,
+        "peak_accel_mps2": amax,
+        "points_w": P,
+        "holds_s": holds,
+    }
     path.update(_yaw(breaks, coef))
     return path
 

@@ -51,7 +51,7 @@ class MissionConfig:
         return (self.file,) if isinstance(self.file, str) else tuple(self.file)
 
     @classmethod
-    def from_cfg(cls, c) -> "MissionConfig":
+    def from_cfg(cls, c) -> MissionConfig:
         if c is None or not c.get("file"):
             raise ConfigError("trajectory=mission needs mission.file (a QGroundControl .plan, .kml or .csv)")
 
@@ -72,12 +72,22 @@ class MissionConfig:
         spd = c.get("speed_mps")
         f = c.file
         files = tuple(str(x) for x in f) if not isinstance(f, str) else str(f)
-        return cls(file=files, relocate=bool(c.get("relocate", False)), relocate_to_m=to,
-                   offset_m=pos("offset_m", True), rotate_deg=rng("rotate_deg"), speed_scale=scale,
-                   altitude_offset_m=rng("altitude_offset_m"), speed_mps=None if spd is None else pos("speed_mps"),
-                   loiter_unlimited_s=pos("loiter_unlimited_s", True), land_agl_m=pos("land_agl_m"),
-                   stop_s=pos("stop_s", True), margin_m=pos("margin_m", True), max_speed_mps=pos("max_speed_mps"),
-                   max_accel_mps2=pos("max_accel_mps2"))
+        return cls(
+            file=files,
+            relocate=bool(c.get("relocate", False)),
+            relocate_to_m=to,
+            offset_m=pos("offset_m", True),
+            rotate_deg=rng("rotate_deg"),
+            speed_scale=scale,
+            altitude_offset_m=rng("altitude_offset_m"),
+            speed_mps=None if spd is None else pos("speed_mps"),
+            loiter_unlimited_s=pos("loiter_unlimited_s", True),
+            land_agl_m=pos("land_agl_m"),
+            stop_s=pos("stop_s", True),
+            margin_m=pos("margin_m", True),
+            max_speed_mps=pos("max_speed_mps"),
+            max_accel_mps2=pos("max_accel_mps2"),
+        )
 
 
 def _h(hf, x, y):
@@ -86,8 +96,9 @@ def _h(hf, x, y):
 
 def _local_en(lat0, lon0, lat, lon):
     """Metres east / north of (lat0, lon0) in a transverse Mercator centred there."""
-    tr = Transformer.from_crs("EPSG:4326", f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84",
-                              always_xy=True)
+    tr = Transformer.from_crs(
+        "EPSG:4326", f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84", always_xy=True
+    )
     e, n = tr.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
     return np.asarray(e), np.asarray(n)
 
@@ -97,8 +108,10 @@ def plan_flights(mc: MissionConfig, region, seed: int, flight_ids):
     mission block). With several files, flight i flies file i mod n (many missions in one batch)."""
     files = mc.files
     ids = np.asarray(flight_ids, np.int64)
-    parts = [_plan_file(dataclasses.replace(mc, file=f), region, seed, ids[k::len(files)]) for k, f in enumerate(files)]
-    order = np.argsort(np.concatenate([np.arange(len(ids))[k::len(files)] for k in range(len(files))]), kind="stable")
+    parts = [
+        _plan_file(dataclasses.replace(mc, file=f), region, seed, ids[k :: len(files)]) for k, f in enumerate(files)
+    ]
+    order = np.argsort(np.concatenate([np.arange(len(ids))[k :: len(files)] for k in range(len(files))]), kind="stable")
     paths = [p for part in parts for p in part[0]]
     recs = [r for part in parts for r in part[2]]
     paths, recs = [paths[i] for i in order], [recs[i] for i in order]
@@ -191,7 +204,8 @@ def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
                 f"margin {pad:g} m): mission spans lon {np.nanmin(lon_m):.5f}..{np.nanmax(lon_m):.5f}, lat "
                 f"{np.nanmin(lat_m):.5f}..{np.nanmax(lat_m):.5f}; the DEM covers lon {rb[0]:.5f}..{rb[2]:.5f}, lat "
                 f"{rb[1]:.5f}..{rb[3]:.5f}. Load a DEM that covers it, or set mission.relocate=true to fly it over "
-                "this region's centre")
+                "this region's centre"
+            )
         try:
             p = mpath.build_path(P, holds, speeds, mc.max_speed_mps, mc.max_accel_mps2, mc.stop_s)
         except ValueError as err:
@@ -203,18 +217,40 @@ def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
         min_agl.append(float(agl.min()))
         paths.append(p)
         lon_w, lat_w = frame.to_wgs84(P[:, 0], P[:, 1])
-        recs.append({
-            "type": "mission", "mission_file": m.source, "duration": p["duration_s"],
-            "waypoints_world": [[float(v) for v in row] for row in P],  # unrounded: the reference rebuilds exactly
-            "waypoints_wgs84": [[float(a), float(b), round(float(z), 3)] for a, b, z in zip(lon_w, lat_w, P[:, 2])],
-            "waypoint_kinds": kinds, "holds_s": [float(h) for h in holds], "speeds_mps": [float(v) for v in speeds],
-            "peak_speed_mps": p["peak_speed_mps"], "peak_accel_mps2": p["peak_accel_mps2"],
-            "offset_m": [ox, oy], "rotation_deg": math.degrees(rot), "speed_scale": scale, "altitude_offset_m": dalt,
-            "planned_min_agl_m": min_agl[-1], "planned_mean_agl_m": mean_agl[-1],
-            "reference": "piecewise polynomial (quintic position, cubic yaw) through the waypoints; see README: Missions",
-            "seed": {"seed": int(seed), "flight_id": int(fid), "key": "jax.random.fold_in(PRNGKey(seed), flight_id)"},
-        })
+        recs.append(
+            {
+                "type": "mission",
+                "mission_file": m.source,
+                "duration": p["duration_s"],
+                "waypoints_world": [[float(v) for v in row] for row in P],  # unrounded: the reference rebuilds exactly
+                "waypoints_wgs84": [[float(a), float(b), round(float(z), 3)] for a, b, z in zip(lon_w, lat_w, P[:, 2])],
+                "waypoint_kinds": kinds,
+                "holds_s": [float(h) for h in holds],
+                "speeds_mps": [float(v) for v in speeds],
+                "peak_speed_mps": p["peak_speed_mps"],
+                "peak_accel_mps2": p["peak_accel_mps2"],
+                "offset_m": [ox, oy],
+                "rotation_deg": math.degrees(rot),
+                "speed_scale": scale,
+                "altitude_offset_m": dalt,
+                "planned_min_agl_m": min_agl[-1],
+                "planned_mean_agl_m": mean_agl[-1],
+                "reference": "piecewise polynomial (quintic position, cubic yaw) through the waypoints; see "
+                "README: Missions",
+                "seed": {
+                    "seed": int(seed),
+                    "flight_id": int(fid),
+                    "key": "jax.random.fold_in(PRNGKey(seed), flight_id)",
+                },
+            }
+        )
     info = {"mean_agl_m": np.asarray(mean_agl), "min_agl_m": np.asarray(min_agl)}
-    block = {"file": m.source, "relocated": mc.relocate, "home_world_m": [hx, hy], "warnings": m.warnings,
-             "plan_home_wgs84": [home_lon, home_lat, m.home_amsl_m], "config": dataclasses.asdict(mc)}
+    block = {
+        "file": m.source,
+        "relocated": mc.relocate,
+        "home_world_m": [hx, hy],
+        "warnings": m.warnings,
+        "plan_home_wgs84": [home_lon, home_lat, m.home_amsl_m],
+        "config": dataclasses.asdict(mc),
+    }
     return paths, info, recs, block

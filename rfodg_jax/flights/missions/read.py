@@ -26,11 +26,28 @@ _FRAME = {3: RELATIVE, 6: RELATIVE, 0: AMSL, 5: AMSL, 10: TERRAIN, 11: TERRAIN}
 # MAV_CMD numbers this engine flies, and those it knows but does not fly (skipped with a warning).
 TAKEOFF, WAYPOINT, LOITER_UNLIM, LOITER_TURNS, LOITER_TIME, RTL, LAND = 22, 16, 17, 18, 19, 20, 21
 VTOL_TAKEOFF, VTOL_LAND, CHANGE_SPEED = 84, 85, 178
-_SKIPPED = {2000: "IMAGE_START_CAPTURE", 2001: "IMAGE_STOP_CAPTURE", 203: "DO_DIGICAM_CONTROL", 530: "SET_CAMERA_MODE",
-            206: "DO_SET_CAM_TRIGG_DIST", 214: "DO_SET_CAM_TRIGG_INTERVAL", 195: "DO_SET_ROI_LOCATION",
-            197: "DO_SET_ROI_NONE", 201: "DO_SET_ROI", 205: "DO_MOUNT_CONTROL", 1000: "DO_GIMBAL_MANAGER_PITCHYAW",
-            3000: "DO_VTOL_TRANSITION", 179: "DO_SET_HOME", 2500: "VIDEO_START_CAPTURE", 2501: "VIDEO_STOP_CAPTURE",
-            112: "CONDITION_DELAY", 177: "DO_JUMP", 189: "DO_LAND_START", 200: "DO_CONTROL_VIDEO", 183: "DO_SET_SERVO"}
+_SKIPPED = {
+    2000: "IMAGE_START_CAPTURE",
+    2001: "IMAGE_STOP_CAPTURE",
+    203: "DO_DIGICAM_CONTROL",
+    530: "SET_CAMERA_MODE",
+    206: "DO_SET_CAM_TRIGG_DIST",
+    214: "DO_SET_CAM_TRIGG_INTERVAL",
+    195: "DO_SET_ROI_LOCATION",
+    197: "DO_SET_ROI_NONE",
+    201: "DO_SET_ROI",
+    205: "DO_MOUNT_CONTROL",
+    1000: "DO_GIMBAL_MANAGER_PITCHYAW",
+    3000: "DO_VTOL_TRANSITION",
+    179: "DO_SET_HOME",
+    2500: "VIDEO_START_CAPTURE",
+    2501: "VIDEO_STOP_CAPTURE",
+    112: "CONDITION_DELAY",
+    177: "DO_JUMP",
+    189: "DO_LAND_START",
+    200: "DO_CONTROL_VIDEO",
+    183: "DO_SET_SERVO",
+}
 
 
 @dataclasses.dataclass
@@ -70,8 +87,10 @@ def read_mission(path, loiter_unlimited_s: float = 30.0) -> Mission:
     else:
         raise MissionError(f"{p}: unknown mission format {suffix!r} (use a QGroundControl .plan, .kml or .csv)")
     if len(m.waypoints) < 2:
-        raise MissionError(f"{p}: the mission has {len(m.waypoints)} flyable waypoint(s); at least 2 are needed"
-                           + (f" (skipped: {'; '.join(m.warnings)})" if m.warnings else ""))
+        raise MissionError(
+            f"{p}: the mission has {len(m.waypoints)} flyable waypoint(s); at least 2 are needed"
+            + (f" (skipped: {'; '.join(m.warnings)})" if m.warnings else "")
+        )
     return m
 
 
@@ -105,8 +124,10 @@ def _alt_ref(item, where):
     frame = item.get("frame")
     if frame in _FRAME:
         return _FRAME[frame]
-    raise MissionError(f"{where}: altitude frame {frame!r} / AltitudeMode {mode!r} is not one this engine resolves "
-                       "(relative 3, AMSL 0, terrain 10)")
+    raise MissionError(
+        f"{where}: altitude frame {frame!r} / AltitudeMode {mode!r} is not one this engine resolves "
+        "(relative 3, AMSL 0, terrain 10)"
+    )
 
 
 def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
@@ -114,9 +135,11 @@ def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
         kind = item.get("complexItemType", "?")
         inner = item.get("TransectStyleComplexItem", {}).get("Items") or item.get("Items") or []
         if not inner:
-            raise MissionError(f"{where}: complex item '{kind}' carries no generated Items (QGroundControl stores "
-                               "them for surveys and corridor scans it has laid out; this one has none), so it "
-                               "cannot be flown; lay it out in QGroundControl and save the plan again")
+            raise MissionError(
+                f"{where}: complex item '{kind}' carries no generated Items (QGroundControl stores "
+                "them for surveys and corridor scans it has laid out; this one has none), so it "
+                "cannot be flown; lay it out in QGroundControl and save the plan again"
+            )
         for j, sub in enumerate(inner):
             _plan_item(m, sub, f"{where} ({kind} item {j + 1})", state, loiter_unlimited_s)
         return
@@ -131,8 +154,9 @@ def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
         m.warnings.append(f"{where}: MAV_CMD {cmd} ({name}) is not flown; skipped")
         return
     if cmd in (VTOL_TAKEOFF, VTOL_LAND):
-        m.warnings.append(f"{where}: VTOL {'takeoff' if cmd == VTOL_TAKEOFF else 'land'} (MAV_CMD {cmd}) flown as a "
-                          "multirotor one")
+        m.warnings.append(
+            f"{where}: VTOL {'takeoff' if cmd == VTOL_TAKEOFF else 'land'} (MAV_CMD {cmd}) flown as a multirotor one"
+        )
     if cmd == RTL:
         m.waypoints.append(Waypoint(math.nan, math.nan, math.nan, RELATIVE, 0.0, state["speed"], "rtl", where))
         return
@@ -149,16 +173,26 @@ def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
             raise MissionError(f"{where}: MAV_CMD {cmd} has no altitude")
         alt, ref = 0.0, TERRAIN
     hold = 0.0
-    if cmd == WAYPOINT:
-        hold = float(params[0] or 0.0)
-    elif cmd == LOITER_TIME:
+    if cmd in (WAYPOINT, LOITER_TIME):
         hold = float(params[0] or 0.0)
     elif cmd in (LOITER_UNLIM, LOITER_TURNS):
         hold = loiter_unlimited_s
-        m.warnings.append(f"{where}: MAV_CMD {cmd} (loiter {'unlimited' if cmd == LOITER_UNLIM else 'turns'}) flown as "
-                          f"a {hold:g} s hold (mission.loiter_unlimited_s)")
-    m.waypoints.append(Waypoint(lat, lon, alt, ref, max(hold, 0.0), state["speed"],
-                                "loiter" if cmd in (LOITER_TIME, LOITER_UNLIM, LOITER_TURNS) else kind, where))
+        m.warnings.append(
+            f"{where}: MAV_CMD {cmd} (loiter {'unlimited' if cmd == LOITER_UNLIM else 'turns'}) flown as "
+            f"a {hold:g} s hold (mission.loiter_unlimited_s)"
+        )
+    m.waypoints.append(
+        Waypoint(
+            lat,
+            lon,
+            alt,
+            ref,
+            max(hold, 0.0),
+            state["speed"],
+            "loiter" if cmd in (LOITER_TIME, LOITER_UNLIM, LOITER_TURNS) else kind,
+            where,
+        )
+    )
 
 
 KML = "{http://www.opengis.net/kml/2.2}"
@@ -173,8 +207,13 @@ def read_kml(p: Path) -> Mission:
     m = Mission(str(p), [])
     for ls in root.iter(f"{KML}LineString"):
         mode = (ls.findtext(f"{KML}altitudeMode") or ls.findtext(f"{GX}altitudeMode") or "clampToGround").strip()
-        ref = {"absolute": AMSL, "relativeToGround": TERRAIN, "clampToGround": TERRAIN,
-               "relativeToSeaFloor": AMSL, "clampToSeaFloor": AMSL}.get(mode, AMSL)
+        ref = {
+            "absolute": AMSL,
+            "relativeToGround": TERRAIN,
+            "clampToGround": TERRAIN,
+            "relativeToSeaFloor": AMSL,
+            "clampToSeaFloor": AMSL,
+        }.get(mode, AMSL)
         for k, tok in enumerate((ls.findtext(f"{KML}coordinates") or "").split()):
             v = [float(x) for x in tok.split(",")]
             alt = v[2] if len(v) > 2 and mode not in ("clampToGround",) else 0.0
@@ -187,7 +226,9 @@ def read_kml(p: Path) -> Mission:
             ref = TERRAIN if mode.startswith(("relative", "clamp")) else AMSL
             for k, c in enumerate(tr.iter(f"{GX}coord")):
                 v = [float(x) for x in c.text.split()]
-                m.waypoints.append(Waypoint(v[1], v[0], v[2] if len(v) > 2 else 0.0, ref, source=f"{p.name} gx:coord {k + 1}"))
+                m.waypoints.append(
+                    Waypoint(v[1], v[0], v[2] if len(v) > 2 else 0.0, ref, source=f"{p.name} gx:coord {k + 1}")
+                )
             if m.waypoints:
                 break
     if not m.waypoints:
@@ -204,7 +245,7 @@ def read_csv(p: Path) -> Mission:
     if not rows:
         raise MissionError(f"{p}: no rows")
     keys = {k.strip().lower(): k for k in rows[0]}
-    pick = lambda *names: next((keys[n] for n in names if n in keys), None)  # noqa: E731
+    pick = lambda *names: next((keys[n] for n in names if n in keys), None)
     klat, klon, kalt = pick("lat", "latitude"), pick("lon", "lng", "longitude"), pick("alt", "altitude", "alt_m")
     if not (klat and klon and kalt):
         raise MissionError(f"{p}: needs lat, lon and alt columns (has {list(rows[0])})")
@@ -212,11 +253,19 @@ def read_csv(p: Path) -> Mission:
     m = Mission(str(p), [])
     for k, r in enumerate(rows):
         try:
-            ref = (r[kref].strip().lower() if kref and r[kref] else AMSL)
+            ref = r[kref].strip().lower() if kref and r[kref] else AMSL
             if ref not in (RELATIVE, AMSL, TERRAIN):
                 raise ValueError(f"alt_ref {ref!r}")
-            m.waypoints.append(Waypoint(float(r[klat]), float(r[klon]), float(r[kalt]), ref,
-                                        speed_mps=float(r[kspd]) if kspd and r[kspd] else None, source=f"{p.name} row {k + 2}"))
+            m.waypoints.append(
+                Waypoint(
+                    float(r[klat]),
+                    float(r[klon]),
+                    float(r[kalt]),
+                    ref,
+                    speed_mps=float(r[kspd]) if kspd and r[kspd] else None,
+                    source=f"{p.name} row {k + 2}",
+                )
+            )
         except ValueError as e:
             raise MissionError(f"{p} row {k + 2}: {e}") from None
     return m

@@ -20,8 +20,9 @@ HAS_TERRAIN_CONTACT = True
 
 def build(params: vehicle.QuadrotorParams, hf: Heightfield, timestep_s: float, terrain_contact: bool) -> mjx.Model:
     """The ``mjx.Model`` of the vehicle over the heightfield ``hf``."""
-    geo = vehicle.HfieldGeometry.from_grid(np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m),
-                                           float(hf.dy_m))
+    geo = vehicle.HfieldGeometry.from_grid(
+        np.asarray(hf.z_m), float(hf.x0_m), float(hf.y0_m), float(hf.dx_m), float(hf.dy_m)
+    )
     return vehicle.build_model(params, geo, timestep_s, terrain_contact)[1]
 
 

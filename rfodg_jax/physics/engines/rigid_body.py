@@ -46,7 +46,9 @@ class RigidBodyModel:
     wrench_per_n: jnp.ndarray  # (6, 4): body [force; torque] per newton of each rotor's thrust
     act_blend: jnp.ndarray  # 1 − exp(−dt/τ): the filterexact step; 1 without motor lag
     ctrl_max_n: jnp.ndarray
-    na: int = dataclasses.field(default=4, metadata={"static": True})  # actuator states (0: no motor lag), as mjx.Model.na
+    na: int = dataclasses.field(
+        default=4, metadata={"static": True}
+    )  # actuator states (0: no motor lag), as mjx.Model.na
 
 
 @pytree_dataclass
@@ -61,7 +63,7 @@ class RigidBodyData:
     xfrc_applied: jnp.ndarray  # (2, 6): per body (world, vehicle) world force and torque at the CoM
     time: jnp.ndarray
 
-    def replace(self, **changes) -> "RigidBodyData":
+    def replace(self, **changes) -> RigidBodyData:
         return dataclasses.replace(self, **changes)
 
 
@@ -72,11 +74,16 @@ def build_model(params: QuadrotorParams, timestep_s: float) -> RigidBodyModel:
     f = np.tile([0.0, 0.0, 1.0], (4, 1))
     torque = np.cross(r, f) + np.outer(ROTOR_SPIN * params.yaw_moment_coeff_m, [0.0, 0.0, 1.0])
     tau = params.motor_time_constant_s
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
     return RigidBodyModel(
-        timestep_s=f32(timestep_s), mass_kg=f32(params.mass_kg), inertia_kgm2=f32(params.inertia_kgm2),
-        wrench_per_n=f32(np.r_[f.T, torque.T]), act_blend=f32(1.0 - np.exp(-timestep_s / tau) if tau > 0 else 1.0),
-        ctrl_max_n=f32(params.max_thrust_per_rotor_n), na=4 if tau > 0 else 0)
+        timestep_s=f32(timestep_s),
+        mass_kg=f32(params.mass_kg),
+        inertia_kgm2=f32(params.inertia_kgm2),
+        wrench_per_n=f32(np.r_[f.T, torque.T]),
+        act_blend=f32(1.0 - np.exp(-timestep_s / tau) if tau > 0 else 1.0),
+        ctrl_max_n=f32(params.max_thrust_per_rotor_n),
+        na=4 if tau > 0 else 0,
+    )
 
 
 def build(params: QuadrotorParams, hf, timestep_s: float, terrain_contact: bool) -> RigidBodyModel:
@@ -92,9 +99,16 @@ def timestep_s(model: RigidBodyModel):
 
 
 def make_data(model: RigidBodyModel) -> RigidBodyData:
-    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
-    return RigidBodyData(qpos=jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32), qvel=z(6), act=z(model.na), ctrl=z(4),
-                         qacc=z(6), xfrc_applied=z(2, 6), time=jnp.float32(0.0))
+    z = lambda *s: jnp.zeros(s, jnp.float32)
+    return RigidBodyData(
+        qpos=jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32),
+        qvel=z(6),
+        act=z(model.na),
+        ctrl=z(4),
+        qacc=z(6),
+        xfrc_applied=z(2, 6),
+        time=jnp.float32(0.0),
+    )
 
 
 def step(model: RigidBodyModel, d: RigidBodyData) -> RigidBodyData:
