@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
-from rfodg_jax.core.config import CONF_PATH
+from rfodg_jax.core import schema
 from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.core.math3d import rpy_to_quat_wxyz
 from rfodg_jax.flights import placement
@@ -45,8 +45,6 @@ from rfodg_jax.render import appearance, frames, raymarch, texture
 from rfodg_jax.sensors import suite
 from rfodg_jax.terrain import default_region
 from rfodg_jax.terrain import region as terrain
-
-CONF = CONF_PATH
 
 
 def device_name() -> str:
@@ -66,7 +64,7 @@ def _flights(hf, batch: int):
 
 
 def _sensors():
-    return suite.SuiteConfig.from_cfg(OmegaConf.load(CONF / "sensors" / "default.yaml"), 200.0, 200.0)
+    return suite.SuiteConfig.from_cfg(schema.default("sensors"), 200.0, 200.0)
 
 
 def bench_rollout(
@@ -210,10 +208,10 @@ def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: b
     """Frames at random poses 40-110 m above the default region (level ± a few degrees, any yaw)."""
     hf = region.heightfield()
     scene = raymarch.make_scene(hf, texture.texture_of(region))
-    cam_cfg = suite.SuiteConfig.from_cfg(OmegaConf.load(CONF / "sensors" / "default.yaml"), 200.0, 200.0).camera
+    cam_cfg = suite.SuiteConfig.from_cfg(schema.default("sensors"), 200.0, 200.0).camera
     cam = raymarch.camera_for(cam_cfg)
     cfg = raymarch.RenderConfig.from_cfg(
-        OmegaConf.merge(OmegaConf.load(CONF / "render" / "default.yaml"), {"march": march})
+        schema.default("render", march=march)
     )
     rng = np.random.default_rng(0)
     x0, y0, x1, y1 = hf.bounds_m()

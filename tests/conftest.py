@@ -110,14 +110,10 @@ def sim(tmp_path_factory):
 
 def sensor_config(**overrides):
     """The default sensor config (conf/sensors/default.yaml) with dotted-key overrides."""
-    from omegaconf import OmegaConf
 
-    from rfodg_jax.core.config import CONF_PATH
+    from rfodg_jax.core import schema
 
-    c = OmegaConf.load(CONF_PATH / "sensors" / "default.yaml")
-    for k, v in overrides.items():
-        OmegaConf.update(c, k, v, merge=False)
-    return c
+    return schema.default("sensors", **overrides)
 
 
 def sensor_suite(physics_rate_hz=200.0, row_rate_hz=200.0, **overrides):

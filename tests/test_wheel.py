@@ -20,13 +20,13 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO
 
 
 def _run(cmd, cwd, env=None, timeout=600):
     res = subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
-    assert res.returncode == 0, f"{' '.join(map(str, cmd))} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+    what = " ".join(map(str, cmd))
+    assert res.returncode == 0, f"{what} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
     return res.stdout
 
 

@@ -1,17 +1,17 @@
-"""The evaluation's settings: ``conf/evaluate/default.yaml``, as the job's ``evaluate`` group or
-read directly by ``rfodg-evaluate`` with ``key=value`` overrides."""
+"""The evaluation's settings: the ``evaluate`` group (:class:`rfodg_jax.core.schema.EvaluateConf`),
+as the job's ``evaluate`` group or read by ``rfodg-evaluate`` with ``key=value`` overrides."""
 
 from __future__ import annotations
 
 import dataclasses
 
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from rfodg_jax.core.config import CONF_PATH, read_number
+from rfodg_jax.core import schema
+from rfodg_jax.core.config import read_number
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.evaluation.image_to_map import SiftConfig
-
-DEFAULTS_YAML = CONF_PATH / "evaluate" / "default.yaml"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,11 +31,14 @@ class EvalConfig:
 
     @classmethod
     def from_cfg(cls, c) -> EvalConfig:
-        c = OmegaConf.merge(OmegaConf.load(DEFAULTS_YAML), c if c is not None else {})
-        known = set(OmegaConf.load(DEFAULTS_YAML))
-        unknown = set(c) - known
+        base = schema.default("evaluate")
+        unknown = set(c or {}) - set(base)
         if unknown:
-            raise ConfigError(f"unknown evaluate option(s) {sorted(unknown)}; known: {sorted(known)}")
+            raise ConfigError(f"unknown evaluate option(s) {sorted(unknown)}; known: {sorted(base)}")
+        try:
+            c = OmegaConf.merge(base, c if c is not None else {})
+        except OmegaConfBaseException as e:
+            raise ConfigError(f"evaluate: {str(e).splitlines()[0]} (key {getattr(e, 'full_key', '?')})") from None
         s, p = c.sift, c.plots
 
         def count(v, name):

@@ -41,7 +41,7 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
         log.info("%s already holds this dataset, complete and checked (sha256): nothing to do", s.out_dir)
         return s.out_dir
 
-    job = plan_job(s, cfg)
+    job = plan_job(s)
     flight_keys = placement.flight_keys(s.seed, job.ids)
     looks_rec, looks = stage.draw_appearances(s.render.appearance, flight_keys)
     claim_output(s.out_dir, replace)

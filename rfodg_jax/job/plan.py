@@ -9,33 +9,29 @@ import logging
 
 import jax
 import numpy as np
-from omegaconf import DictConfig
 
-from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.dataset import manifest as mf
 from rfodg_jax.flights import placement
 from rfodg_jax.flights.missions.plan import plan_flights
 from rfodg_jax.flights.parametric import phase_for_length
-from rfodg_jax.job.settings import Settings
+from rfodg_jax.job.settings import Settings, TerrainSource
 from rfodg_jax.terrain import default_region
 from rfodg_jax.terrain import region as terrain
 
 log = logging.getLogger("rfodg_jax")
 
 
-def load_terrain(cfg: DictConfig) -> terrain.Region:
-    tc = cfg.terrain
-    dem, ortho = tc.get("dem"), tc.get("ortho")
+def load_terrain(src: TerrainSource) -> terrain.Region:
+    """The job's region: the user's DEM (and orthophoto), or the embedded default region."""
+    dem, ortho = src.dem, src.ortho
     if dem is None:
-        if ortho is not None:
-            raise ConfigError("terrain.ortho is set but terrain.dem is not; give the DEM the orthophoto belongs to")
-        dem, ortho = default_region.ensure_default_region(tc.get("cache_dir"))
+        dem, ortho = default_region.ensure_default_region(src.cache_dir)
     return terrain.load_region(
         dem,
         ortho,
-        resolution_m=tc.get("resolution_m"),
-        ortho_resolution_m=float(tc.get("ortho_resolution_m", 1.0)),
-        relief_resolution_m=tc.get("relief_resolution_m"),
+        resolution_m=src.resolution_m,
+        ortho_resolution_m=src.ortho_resolution_m,
+        relief_resolution_m=src.relief_resolution_m,
     )
 
 
@@ -77,9 +73,9 @@ class JobPlan:
     n_rows: np.ndarray  # (n,) rows per flight
 
 
-def plan_job(s: Settings, cfg: DictConfig) -> JobPlan:
+def plan_job(s: Settings) -> JobPlan:
     """Load the terrain and place (or plan) every flight of the job."""
-    region = load_terrain(cfg)
+    region = load_terrain(s.terrain)
     hf = region.heightfield()
     g = region.grid
     log.info(

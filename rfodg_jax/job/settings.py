@@ -27,10 +27,36 @@ from rfodg_jax.sensors import suite
 
 
 @dataclasses.dataclass(frozen=True)
+class TerrainSource:
+    """Where the terrain comes from (the ``terrain`` group): a DEM and orthophoto, or the default region."""
+
+    dem: str | None  # None: the embedded default region
+    ortho: str | None  # None: shaded relief of the DEM
+    resolution_m: float | None
+    ortho_resolution_m: float
+    relief_resolution_m: float | None
+    cache_dir: str | None
+
+    @classmethod
+    def from_cfg(cls, tc) -> TerrainSource:
+        if tc.dem is None and tc.ortho is not None:
+            raise ConfigError("terrain.ortho is set but terrain.dem is not; give the DEM the orthophoto belongs to")
+        return cls(
+            dem=tc.dem,
+            ortho=tc.ortho,
+            resolution_m=tc.resolution_m,
+            ortho_resolution_m=float(tc.ortho_resolution_m),
+            relief_resolution_m=tc.relief_resolution_m,
+            cache_dir=tc.cache_dir,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
 class Settings:
     """The validated, typed view of the Hydra config that the job needs."""
 
     seed: int
+    terrain: TerrainSource
     num_flights: int
     first_flight_id: int
     duration_s: float | None
@@ -90,6 +116,7 @@ class Settings:
         physics["batch_size"] = max(fps, physics["batch_size"] // fps * fps)  # whole shards per batch
         return cls(
             seed=_seed(cfg.seed),
+            terrain=TerrainSource.from_cfg(cfg.terrain),
             **_length(cfg.trajectory, is_mission),
             **physics,
             **output,

@@ -49,7 +49,7 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
     """Yield the job's rows (and frames, unless ``frames`` is False or rendering is off) chunk by
     chunk, batch by batch, as device arrays."""
     s = Settings.from_cfg(cfg)
-    job = plan_job(s, cfg)
+    job = plan_job(s)
     model, cp = physics_of(s, job.hf)
     mesh = sharding.flight_mesh() if s.shard else None
     model, hf, cp = sharding.replicate((model, job.hf, cp), mesh)

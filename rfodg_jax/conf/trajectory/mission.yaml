@@ -1,4 +1,8 @@
-# A user-defined mission (see conf/mission/default.yaml for mission.file and its options).
+# A user-defined mission (the mission group sets mission.file and its options).
+defaults:
+  - base
+  - _self_
+
 name: mission
 num_flights: ${mission.num_flights}
 first_flight_id: 0

@@ -1,0 +1,109 @@
+"""Configuration declared once (rfodg_jax.core.schema) and the one column table (rfodg_jax.dataset.columns)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import cfg
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from rfodg_jax.core import schema
+from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.dataset import columns as cols
+
+# The paper's 21 columns, in the paper's order (OS-RFODG, Table 2), typed here independently of the code.
+PAPER = [
+    "timestamp", "image_name", "tx", "ty", "tz", "vel_x", "vel_y", "vel_z", "orientation_x", "orientation_y",
+    "orientation_z", "angular_vel_x", "angular_vel_y", "angular_vel_z", "linear_acc_x", "linear_acc_y",
+    "linear_acc_z", "latitude", "longitude", "lidar_range", "AMSL",
+]  # fmt: skip
+
+
+def test_every_group_yaml_starts_from_its_schema_and_composes():
+    c = cfg()
+    for group, cls in schema.GROUPS.items():
+        node = c[group]
+        assert OmegaConf.get_type(node) is cls, group  # typed by the schema, not a plain dict
+        assert set(node) == {f.name for f in dataclasses.fields(cls)}, group
+    # Variants set only what they change, on top of the same schema.
+    assert cfg("environment=windy").environment.wind.enabled is True
+    assert cfg("trajectory=circle").trajectory.types == ["circle"]
+    assert cfg("experiment=paper_taif").trajectory.num_flights == 6
+
+
+def test_wrong_types_and_unknown_keys_are_refused_when_composing():
+    with pytest.raises(ConfigCompositionException, match=r"physics\.batch_size=abc"):
+        cfg("physics.batch_size=abc")
+    with pytest.raises(ConfigCompositionException, match=r"sensors\.gps\.horizontal_sigma"):
+        cfg("sensors.gps.horizontal_sigma=3")  # the key is horizontal_sigma_m
+    with pytest.raises(ConfigCompositionException):
+        cfg("render.enabled=maybe")
+
+
+def test_range_checks_stay_on_top_with_messages_that_name_the_key():
+    from rfodg_jax.job.settings import Settings
+
+    with pytest.raises(ConfigError, match=r"trajectory\.num_flights must be a positive integer"):
+        Settings.from_cfg(cfg("trajectory.num_flights=0"))
+    with pytest.raises(ConfigError, match=r"terrain\.ortho is set but terrain\.dem is not"):
+        Settings.from_cfg(cfg("terrain.ortho=o.tif"))
+
+
+def test_runtime_defaults_equal_the_schema_defaults():
+    """The typed objects keep constructor defaults for code and tests; they must never drift from
+    the declared configuration."""
+    from rfodg_jax.evaluation.config import EvalConfig
+    from rfodg_jax.flights.placement import PlacementConfig
+    from rfodg_jax.physics.controller import ControllerConfig
+    from rfodg_jax.physics.vehicle import QuadrotorParams
+    from rfodg_jax.physics.wind import WindConfig
+    from rfodg_jax.render.appearance import AppearanceConfig
+    from rfodg_jax.sensors.dropout import DropoutConfig
+
+    assert ControllerConfig.from_cfg(schema.default("controller")) == ControllerConfig()
+    assert QuadrotorParams.from_cfg(schema.default("vehicle")) == QuadrotorParams()
+    assert WindConfig.from_cfg(schema.default("environment").wind) == WindConfig()
+    assert PlacementConfig.from_cfg(schema.default("trajectory")) == PlacementConfig()
+    assert EvalConfig.from_cfg(schema.default("evaluate")) == EvalConfig()
+    assert AppearanceConfig.from_cfg(schema.default("render").appearance) == AppearanceConfig()
+    assert DropoutConfig.from_cfg(schema.default("sensors").imu.dropout, "sensors.imu") == DropoutConfig()
+
+
+def test_the_column_table_keeps_the_papers_columns_first_and_in_order():
+    assert cols.PAPER_COLUMNS == PAPER
+    assert [c.name for c in cols.COLUMNS[:21]] == PAPER
+    assert cols.ordered(["flight_id", "AMSL", "timestamp", "zzz", "tx"]) == [
+        "timestamp",
+        "tx",
+        "AMSL",
+        "flight_id",
+        "zzz",
+    ]
+    sch = cols.schema(["timestamp", "latitude", "tx", "flight_id", "crashed"])
+    assert [str(f.type) for f in sch] == ["double", "float", "double", "int64", "bool"]
+    assert sch.field("tx").metadata[b"description"].startswith(b"ground-truth position")
+
+
+def test_the_column_table_covers_every_row_field_of_the_rollout(sim):
+    """Every field the rollout puts in a row becomes a spool column, and every spool column comes
+    from a row field: a new sensor output cannot be silently dropped."""
+    from conftest import BATCH, run_flights
+
+    from rfodg_jax.flights.placement import PlacementConfig, place_flights
+    from rfodg_jax.sensors import suite
+
+    assert tuple(suite.NAMES) == cols.STAMPED_SENSORS
+    trajs, _ = place_flights(0, np.arange(BATCH), sim["hf"], PlacementConfig(margin_m=300.0))
+    rows, _ = run_flights(sim, trajs, 0.2)
+    sources = {c.source for c in cols.COLUMNS + cols.SPOOL_ONLY if c.source is not None}
+    assert sources == set(rows)
+    out = cols.rows_to_columns(rows)
+    assert set(out) == set(cols.SPOOL_DTYPES)
+    for name, arr in out.items():
+        assert arr.shape == rows["pos_m"].shape[:2], name  # (T, B): one value per row and flight
+        assert arr.dtype == cols.SPOOL_DTYPES[name], name
+    np.testing.assert_array_equal(out["ty"], rows["pos_m"][..., 1])
+    np.testing.assert_array_equal(out["angular_vel_z"], rows["imu_meas"][..., 5])  # gyro after the accelerometer
