@@ -20,6 +20,9 @@ import importlib
 from typing import TYPE_CHECKING
 
 from rfodg_jax.core import _xla_flags  # noqa: F401  (must run before JAX starts its backend)
+from rfodg_jax.core import schema as _schema
+
+_schema.register()  # the config groups' structured configs, before any Hydra composition
 
 __version__ = "0.1.0"
 __all__ = ["Dataset", "__version__", "evaluate", "generate", "stream"]

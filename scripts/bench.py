@@ -210,9 +210,7 @@ def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: b
     scene = raymarch.make_scene(hf, texture.texture_of(region))
     cam_cfg = suite.SuiteConfig.from_cfg(schema.default("sensors"), 200.0, 200.0).camera
     cam = raymarch.camera_for(cam_cfg)
-    cfg = raymarch.RenderConfig.from_cfg(
-        schema.default("render", march=march)
-    )
+    cfg = raymarch.RenderConfig.from_cfg(schema.default("render", march=march))
     rng = np.random.default_rng(0)
     x0, y0, x1, y1 = hf.bounds_m()
     x, y = rng.uniform(x0 + 300, x1 - 300, n_frames), rng.uniform(y0 + 300, y1 - 300, n_frames)

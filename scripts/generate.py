@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Generate a dataset (the main job). Same as the ``rfodg-generate`` console script.
 
-python scripts/generate.py                                   # default region, 64 flights
+python scripts/generate.py                                   # default region, 8 flights × 60 s
 python scripts/generate.py trajectory.num_flights=4096 output.dir=/data/x
 python scripts/generate.py terrain.dem=path/to/dem.tif terrain.ortho=path/to/ortho.tif
 """

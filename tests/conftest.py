@@ -109,7 +109,7 @@ def sim(tmp_path_factory):
 
 
 def sensor_config(**overrides):
-    """The default sensor config (conf/sensors/default.yaml) with dotted-key overrides."""
+    """The default sensor config (the sensors group's schema defaults) with dotted-key overrides."""
 
     from rfodg_jax.core import schema
 

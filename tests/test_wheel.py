@@ -67,8 +67,18 @@ def test_wheel_installed_in_a_fresh_venv_runs_a_job_outside_the_checkout(wheel, 
     assert Path(where).resolve().is_relative_to(env_dir.resolve()), f"rfodg_jax imported from {where}, not the wheel"
 
     out = work / "ds"
-    _run([bindir / "rfodg-generate", "trajectory.num_flights=2", "trajectory.duration_s=2", "output.progress=false",
-          "sensors.camera.rate_hz=1", f"output.dir={out}"], cwd=work, env=env)
+    _run(
+        [
+            bindir / "rfodg-generate",
+            "trajectory.num_flights=2",
+            "trajectory.duration_s=2",
+            "output.progress=false",
+            "sensors.camera.rate_hz=1",
+            f"output.dir={out}",
+        ],
+        cwd=work,
+        env=env,
+    )
     m = json.loads((out / "manifest.json").read_text())
     assert m["complete"] is True and m["summary"]["flights"] == 2
     assert m["summary"]["rows"] == 2 * 401

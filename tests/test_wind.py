@@ -169,7 +169,7 @@ def test_tracking_degrades_with_intensity_but_stays_bounded(sim):
     print("wind tracking (20 s, 8 flights, 5 m/s mean wind, 2 gusts/min):", stats)
     for key in ("dev_rms_m", "att_dev_rms_deg"):
         assert stats["none"][key] < stats["light"][key] < stats["moderate"][key], (key, stats)
-    # The documented bound (README: Wind): at moderate turbulence flights stay within 3 m of the reference.
+    # The documented bound (docs/physics.md, Wind): at moderate turbulence flights stay within 3 m of the reference.
     assert stats["moderate"]["max_m"] < 3.0 and not stats["moderate"]["crashed"], stats
 
 

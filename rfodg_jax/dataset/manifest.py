@@ -1,4 +1,4 @@
-"""manifest.json: what makes a dataset describe itself (DESIGN.md lists the keys)."""
+"""manifest.json: what makes a dataset describe itself (docs/dataset.md lists the keys)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Evaluation: the paper's three checks and our consistency checks on a written dataset.
 
-- :mod:`.config`        the settings (``conf/evaluate/default.yaml``)
+- :mod:`.config`        the settings (the ``evaluate`` group, ``core/schema.py``)
 - :mod:`.raster`        GeoTIFF sampling with rasterio (bilinear, any CRS), independent of the engine
 - :mod:`.reference`     each flight's planned reference rebuilt from the manifest; cross-track error
 - :mod:`.elevation`     terrain profiles from the dataset against the source DEM (paper 4.3.2, Table 5)

@@ -1,8 +1,9 @@
 """``rfodg-evaluate <dataset> [--out DIR] [--strict] [--dem PATH] [key=value ...]``.
 
-The key=value overrides are conf/evaluate/default.yaml's (e.g. ``sift.frames_per_flight=8``,
-``plots.profiles=12``). Exit status: 0 when it ran (failed checks are reported loudly), 1 when a
-consistency check failed under --strict, 2 when the dataset or an option is unusable.
+The key=value overrides are the ``evaluate`` group's (``EvaluateConf`` in rfodg_jax/core/schema.py),
+e.g. ``sift.frames_per_flight=8``, ``plots.profiles=12``. Exit status: 0 when it ran (failed checks
+are reported loudly), 1 when a consistency check failed under --strict, 2 when the dataset or an
+option is unusable.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def parse(argv):
     ap.add_argument("--out", help="output folder (default: <dataset>/eval)")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a consistency check fails")
     ap.add_argument("--dem", help="DEM GeoTIFF for the elevation check (default: the manifest's source DEM)")
-    ap.add_argument("overrides", nargs="*", help="key=value settings of conf/evaluate/default.yaml")
+    ap.add_argument("overrides", nargs="*", help="key=value settings of the evaluate group (EvaluateConf)")
     return ap.parse_intermixed_args(argv)
 
 

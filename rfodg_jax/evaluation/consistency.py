@@ -75,13 +75,25 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
     crashed = a["crashed"].astype(bool)
     alive = ~crashed
     n = len(a["timestamp"])
-    t = a["timestamp"]
     p = {"rows": n, "flight_rows_expected": None, "problems": []}
-    prob = p["problems"]
+    p["stamp_intervals"] = _time_partials(a, sens, rate, p["problems"])
+    _camera_partials(a, sens, crashed, p)
+    p["velocity"] = _velocity_partials(a, alive, rate)
+    p["imu"] = _imu_partials(a, manifest, alive)
+    p["gps"] = _gps_partials(a, manifest, alive, rate, world_frame)
+    p["baro"] = _baro_partials(a, sens, alive, rate)
+    p["lidar"] = _lidar_partials(a, manifest, hf)
+    return p
+
+
+def _time_partials(a: dict, sens: dict, rate_hz: float, prob: list) -> dict:
+    """Row timestamps and sensor stamps checked (findings into ``prob``); {sensor: its stamp intervals, s}."""
+    n = len(a["timestamp"])
+    t = a["timestamp"]
     # --- time
-    if n and (t[0] != 0.0 or np.any(np.abs(np.diff(t) - 1.0 / rate) > 1e-9)):
+    if n and (t[0] != 0.0 or np.any(np.abs(np.diff(t) - 1.0 / rate_hz) > 1e-9)):
         prob.append(("timestamps", "timestamps do not start at 0 and step by 1/rows.rate_hz"))
-    p["stamp_intervals"] = {}
+    intervals = {}
     for s in SENSOR_STAMPS:
         col = f"{s}_stamp"
         if col not in a:
@@ -94,7 +106,13 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
         u = np.unique(st[fin])
         if u.size and np.any(np.abs(u * r - np.round(u * r)) > 1e-6):
             prob.append(("sensor_stamps", f"{col} holds times off the {r:g} Hz sample grid"))
-        p["stamp_intervals"][s] = np.diff(u)
+        intervals[s] = np.diff(u)
+    return intervals
+
+
+def _camera_partials(a: dict, sens: dict, crashed, p: dict) -> None:
+    """The camera rows checked (findings into p["problems"]); p["frames"] (file names) and p["frame_rows"]."""
+    prob = p["problems"]
     # --- camera rows
     cam = sens.get("camera", {})
     img = a.get("image_name")
@@ -111,11 +129,15 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
         if "depth_name" in a:
             names += [a["depth_name"][r] for r in rows if a["depth_name"][r] is not None]
         p["frames"] = names
+
+
+def _velocity_partials(a: dict, alive, rate_hz: float) -> Moments:
+    """Moments of velocity minus the differenced position, m/s."""
     # --- kinematics: velocity against the position differenced over ≥ 0.1 s (float32 positions
     # of a few km are quantised to ~0.5 mm, too coarse to difference row by row)
-    k = max(1, int(round(0.1 * rate)))
+    k = max(1, int(round(0.1 * rate_hz)))
     ok_rows = np.flatnonzero(alive)
-    p["velocity"] = Moments()
+    velocity = Moments()
     if ok_rows.size > k + 1:
         last = ok_rows[-1]
         i0 = np.arange(0, last - k + 1)
@@ -124,21 +146,34 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
             vel = a[v].astype(np.float64)
             c = np.r_[0.0, np.cumsum(0.5 * (vel[1:] + vel[:-1]))]  # trapezoid ∫v over rows, in row units
             mean_v = (c[i0 + k] - c[i0]) / k
-            p["velocity"].add((pos[i0 + k] - pos[i0]) * rate / k - mean_v)
+            velocity.add((pos[i0 + k] - pos[i0]) * rate_hz / k - mean_v)
+    return velocity
+
+
+def _imu_partials(a: dict, manifest: dict, alive) -> dict:
+    """{gyro, accel: white-noise and bias moments of the IMU against truth, duration s}."""
+    sens = manifest["sensors"]
+    n = len(a["timestamp"])
     # --- IMU against truth, in imu_link
     R_imu, _ = mount(manifest, "imu")  # the lever arm of an off-centre IMU is left in the residual
     irows = sample_rows(a["imu_stamp"]) if "imu_stamp" in a else np.arange(n)
     irows = irows[alive[irows]]
-    p["imu"] = {}
+    imu = {}
     for name, meas, truth in (("gyro", "angular_vel", "gt_angular_vel"), ("accel", "linear_acc", "gt_linear_acc")):
         m = np.stack([a[f"{meas}_{c}"][irows] for c in "xyz"], 1).astype(np.float64)
         g = np.stack([a[f"{truth}_{c}"][irows] for c in "xyz"], 1).astype(np.float64) @ R_imu
         res = m - g
-        p["imu"][name] = {
+        imu[name] = {
             "white": Moments().add(np.concatenate([_first_diff(res[:, j], irows, 1) for j in range(3)]) / math.sqrt(2)),
             "bias": Moments().add(np.nanmean(res, axis=0) if len(res) else []),
             "duration_s": len(irows) / float(sens["imu"]["rate_hz"]),
         }
+    return imu
+
+
+def _gps_partials(a: dict, manifest: dict, alive, rate_hz: float, world_frame) -> dict:
+    """Moments of the GPS error against the antenna's true position, m (whole and fix-to-fix)."""
+    sens = manifest["sensors"]
     # --- GPS against the antenna's true position
     grows = sample_rows(a["gps_stamp"])
     grows = grows[alive[grows] & np.isfinite(a["latitude"][grows])]
@@ -146,27 +181,35 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
     ant, _ = sensor_poses(a, manifest, "gps", grows)
     res_h = np.stack([ex - ant[:, 0], ey - ant[:, 1]], 1)
     res_v = a["gps_altitude"][grows] - ant[:, 2]
-    gap = int(round(rate / float(sens["gps"]["rate_hz"])))
-    p["gps"] = {
+    gap = int(round(rate_hz / float(sens["gps"]["rate_hz"])))
+    return {
         "h": Moments().add(res_h),
         "v": Moments().add(res_v),
         "h_white": Moments().add(
             np.concatenate([_first_diff(res_h[:, j], grows, gap) for j in range(2)]) / math.sqrt(2)
         ),
         "v_white": Moments().add(_first_diff(res_v, grows, gap) / math.sqrt(2)),
-        "duration_s": float(alive.sum()) / rate,
+        "duration_s": float(alive.sum()) / rate_hz,
     }
+
+
+def _baro_partials(a: dict, sens: dict, alive, rate_hz: float) -> dict:
+    """{white: moments of the barometric altitude's fix-to-fix error against gt_amsl, m}."""
     # --- barometer
     brows = sample_rows(a["baro_stamp"])
     brows = brows[alive[brows] & np.isfinite(a["AMSL"][brows])]
     res_b = a["AMSL"][brows].astype(np.float64) - a["gt_amsl"][brows]
-    p["baro"] = {
+    return {
         "white": Moments().add(
-            _first_diff(res_b, brows, int(round(rate / float(sens["baro"]["rate_hz"])))) / math.sqrt(2)
+            _first_diff(res_b, brows, int(round(rate_hz / float(sens["baro"]["rate_hz"])))) / math.sqrt(2)
         )
     }
+
+
+def _lidar_partials(a: dict, manifest: dict, hf) -> dict:
+    """LiDAR range error moments (m) and missing / phantom return counts against a ray cast on the DEM."""
+    lid = manifest["sensors"]["lidar"]
     # --- LiDAR against a ray cast on the world DEM from the true pose
-    lid = sens["lidar"]
     lrows = lidar_rows(a)
     o, R_wl = sensor_poses(a, manifest, "lidar", lrows)
     true_r = cast(hf, o, -R_wl[:, :, 2], float(lid["max_range_m"]) + 20.0, n_steps=512)  # beam along −z
@@ -184,13 +227,12 @@ def flight_partials(a: dict, manifest: dict, hf, world_frame) -> dict:
         | (true_r > float(lid["max_range_m"]) + margin)
         | (true_r < float(lid["min_range_m"]) - margin)
     )
-    p["lidar"] = {
+    return {
         "res": Moments().add((meas_r - true_r)[in_range & np.isfinite(meas_r)]),
         "missing_returns": int(np.sum(clear & ~np.isfinite(meas_r))),
         "phantom_returns": int(np.sum(far & np.isfinite(meas_r))),
         "samples": len(lrows),
     }
-    return p
 
 
 def _sigma_check(
@@ -225,8 +267,24 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
     root = dataset_root
     sens = manifest["sensors"]
     rate = float(manifest["rows"]["rate_hz"])
-    out: list[Check] = []
     flights = {f["flight_id"]: f for f in manifest["flights"]}
+    out: list[Check] = _problem_checks(parts)
+    out.append(_row_count_check(parts, flights))
+    out += _rate_checks(parts, sens, rate)
+    out += _frame_checks(parts, sens, root, flights)
+    out.append(_velocity_check(parts))
+    out += _imu_checks(parts, sens["imu"])
+    out += _gps_checks(parts, sens["gps"])
+    out.append(_baro_check(parts, sens["baro"]))
+    out += _lidar_checks(parts, sens["lidar"])
+    if verify_checksums:
+        out.append(_checksum_check(manifest, root))
+    return out
+
+
+def _problem_checks(parts: list) -> list[Check]:
+    """The timestamps, sensor_stamps and camera_rows checks from the flights' findings."""
+    out = []
 
     def problems(kind):
         return [(fid, msg) for fid, p in parts for k, msg in p["problems"] if k == kind]
@@ -246,17 +304,25 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
                 label + ("" if not pr else ": " + "; ".join(f"flight {f}: {m}" for f, m in pr[:5])),
             )
         )
+    return out
+
+
+def _row_count_check(parts: list, flights: dict) -> Check:
+    """Rows per flight against the manifest's flight records."""
     # row counts
     bad = [fid for fid, p in parts if flights.get(fid, {}).get("rows") not in (None, p["rows"])]
-    out.append(
-        Check(
-            "row_counts",
-            not bad,
-            len(bad),
-            0,
-            "rows per flight as the manifest lists them" + (f": flights {bad[:10]} differ" if bad else ""),
-        )
+    return Check(
+        "row_counts",
+        not bad,
+        len(bad),
+        0,
+        "rows per flight as the manifest lists them" + (f": flights {bad[:10]} differ" if bad else ""),
     )
+
+
+def _rate_checks(parts: list, sens: dict, rate_hz: float) -> list[Check]:
+    """Every stamped sensor's rate from its stamps, and the camera's from its rows, against the configured Hz."""
+    out = []
     # sensor rates from stamps
     for s in SENSOR_STAMPS:
         iv = [p["stamp_intervals"][s] for _, p in parts if s in p["stamp_intervals"] and p["stamp_intervals"][s].size]
@@ -277,16 +343,23 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
     fr = [np.diff(p["frame_rows"]) for _, p in parts if p.get("frame_rows") is not None and len(p["frame_rows"]) > 1]
     if fr and cam.get("every_n_rows"):
         med = float(np.median(np.concatenate(fr)))
-        want = rate / int(cam["every_n_rows"])
+        want = rate_hz / int(cam["every_n_rows"])
         out.append(
             Check(
                 "rate_camera",
-                abs(rate / med - want) < 1e-9,
-                rate / med,
+                abs(rate_hz / med - want) < 1e-9,
+                rate_hz / med,
                 want,
-                f"camera rate from image_name rows: {rate / med:.6g} Hz vs {want:g} Hz",
+                f"camera rate from image_name rows: {rate_hz / med:.6g} Hz vs {want:g} Hz",
             )
         )
+    return out
+
+
+def _frame_checks(parts: list, sens: dict, root, flights: dict) -> list[Check]:
+    """Every listed frame file on disk, and the frames per flight against the manifest."""
+    out = []
+    cam = sens.get("camera", {})
     # frames on disk, and the manifest's frame counts
     missing, total = [], 0
     for _, p in parts:
@@ -317,21 +390,28 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
                 "frames per flight as the manifest counts them" + (f": flights {bad[:10]} differ" if bad else ""),
             )
         )
+    return out
+
+
+def _velocity_check(parts: list) -> Check:
+    """The pooled velocity-against-position residual, m/s RMS."""
     # velocity vs position
     vel = Moments()
     for _, p in parts:
         vel.merge(p["velocity"])
-    out.append(
-        Check(
-            "velocity_vs_position",
-            vel.n == 0 or vel.rms < 0.02,
-            round(vel.rms, 6),
-            "< 0.02 m/s RMS",
-            f"vel_* against tx..tz differenced over 0.1 s: RMS difference {vel.rms:.4g} m/s ({vel.n} samples)",
-        )
+    return Check(
+        "velocity_vs_position",
+        vel.n == 0 or vel.rms < 0.02,
+        round(vel.rms, 6),
+        "< 0.02 m/s RMS",
+        f"vel_* against tx..tz differenced over 0.1 s: RMS difference {vel.rms:.4g} m/s ({vel.n} samples)",
     )
+
+
+def _imu_checks(parts: list, imu: dict) -> list[Check]:
+    """The gyro's and the accelerometer's white noise and per-flight bias against the configured σ."""
+    out = []
     # IMU
-    imu = sens["imu"]
     on = bool(imu.get("noise", True))
     for name, sigma, turn_on, rw, unit, abs_tol in (
         (
@@ -383,8 +463,13 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
                 abs_tol,
             )
         )
+    return out
+
+
+def _gps_checks(parts: list, g: dict) -> list[Check]:
+    """The GPS error (white and correlated together) and its fix-to-fix step against the configured σ."""
+    out = []
     # GPS
-    g = sens["gps"]
     on = bool(g.get("noise", True))
     h, v, hw, vw = Moments(), Moments(), Moments(), Moments()
     n_eff = 0.0
@@ -430,25 +515,31 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
                 0.01,
             )
         )
+    return out
+
+
+def _baro_check(parts: list, b: dict) -> Check:
+    """The barometric altitude's white noise against the configured σ, m."""
     # barometer
-    b = sens["baro"]
     bw = Moments()
     for _, p in parts:
         bw.merge(p["baro"]["white"])
-    out.append(
-        _sigma_check(
-            "baro_noise",
-            bw,
-            float(b["altitude_noise_sigma_m"]),
-            bw.n,
-            0.05,
-            "barometric altitude white noise (m) against gt_amsl",
-            bool(b.get("noise", True)),
-            0.01,
-        )
+    return _sigma_check(
+        "baro_noise",
+        bw,
+        float(b["altitude_noise_sigma_m"]),
+        bw.n,
+        0.05,
+        "barometric altitude white noise (m) against gt_amsl",
+        bool(b.get("noise", True)),
+        0.01,
     )
+
+
+def _lidar_checks(parts: list, lid: dict) -> list[Check]:
+    """The LiDAR range noise against the configured σ (m), and a return exactly where the terrain is in range."""
+    out = []
     # LiDAR
-    lid = sens["lidar"]
     lr = Moments()
     miss = phantom = samples = 0
     for _, p in parts:
@@ -479,22 +570,23 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
             f"{miss} missing{' — dropouts are on' if dropout else ''}, {phantom} beyond the limits)",
         )
     )
-    if verify_checksums:
-        bad = []
-        for s in manifest.get("shards", []):
-            hsh = hashlib.sha256()
-            with open(root / s["path"], "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 22), b""):
-                    hsh.update(block)
-            if hsh.hexdigest() != s.get("sha256"):
-                bad.append(s["path"])
-        out.append(
-            Check(
-                "shard_checksums",
-                not bad,
-                len(bad),
-                0,
-                "every shard's sha256 as the manifest records it" + (f": {', '.join(bad[:5])} differ" if bad else ""),
-            )
-        )
     return out
+
+
+def _checksum_check(manifest: dict, root) -> Check:
+    """Every shard's sha256 against the manifest's record."""
+    bad = []
+    for s in manifest.get("shards", []):
+        hsh = hashlib.sha256()
+        with open(root / s["path"], "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 22), b""):
+                hsh.update(block)
+        if hsh.hexdigest() != s.get("sha256"):
+            bad.append(s["path"])
+    return Check(
+        "shard_checksums",
+        not bad,
+        len(bad),
+        0,
+        "every shard's sha256 as the manifest records it" + (f": {', '.join(bad[:5])} differ" if bad else ""),
+    )

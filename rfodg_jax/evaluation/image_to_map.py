@@ -111,18 +111,7 @@ def register(
         return {**out, "reason": "the principal ray does not meet the terrain"}
     truth = pts[0, :2]
     gsd = depth / K[0, 0]
-    foot = pts[np.isfinite(pts[:, 0])]
-    half_w = w * gsd / 2
-    x0, x1 = foot[:, 0].min() - cfg.margin_m, foot[:, 0].max() + cfg.margin_m
-    y0, y1 = foot[:, 1].min() - cfg.margin_m, foot[:, 1].max() + cfg.margin_m
-    if len(foot) < 5:  # a corner sees the sky: search a square of the frame's nominal width
-        x0, x1 = min(x0, truth[0] - half_w - cfg.margin_m), max(x1, truth[0] + half_w + cfg.margin_m)
-        y0, y1 = min(y0, truth[1] - half_w - cfg.margin_m), max(y1, truth[1] + half_w + cfg.margin_m)
-    H_map, W_map = ortho.height, ortho.width
-    c0 = int(np.clip(np.floor((x0 - ortho.x_left_m) / ortho.res_m), 0, W_map))
-    c1 = int(np.clip(np.ceil((x1 - ortho.x_left_m) / ortho.res_m), 0, W_map))
-    r0 = int(np.clip(np.floor((ortho.y_top_m - y1) / ortho.res_m), 0, H_map))
-    r1 = int(np.clip(np.ceil((ortho.y_top_m - y0) / ortho.res_m), 0, H_map))
+    r0, r1, c0, c1 = _search_window_px(pts, truth, w * gsd / 2, ortho, cfg.margin_m)
     out.update(truth_xy_m=[float(truth[0]), float(truth[1])], gsd_m=float(gsd))
     if c1 <= c0 or r1 <= r0:
         return {**out, "reason": "the footprint lies outside the orthophoto"}
@@ -136,17 +125,10 @@ def register(
     crop = cv2.resize(
         ortho.crop(r0, r1, c0, c1), None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA
     )
-    sift = cv2.SIFT_create()
-    g1 = cv2.cvtColor(np.ascontiguousarray(frame_rgb), cv2.COLOR_RGB2GRAY)
-    g2 = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
-    k1, d1 = sift.detectAndCompute(g1, None)
-    k2, d2 = sift.detectAndCompute(g2, None)
+    k1, k2, good = _ratio_matches(frame_rgb, crop, cfg.ratio)
     out.update(keypoints_frame=len(k1), keypoints_map=len(k2))
-    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+    if good is None:
         return {**out, "reason": "too few keypoints"}
-    good = [
-        m[0] for m in cv2.BFMatcher().knnMatch(d1, d2, k=2) if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance
-    ]
     out["matches"] = len(good)
     if len(good) < max(4, cfg.min_matches):
         return {**out, "reason": f"too few ratio-test matches ({len(good)} < {max(4, cfg.min_matches)})"}
@@ -158,9 +140,7 @@ def register(
     if Hm is None:
         return {**out, "reason": "RANSAC found no homography"}
     inl = int(mask.sum())
-    c = Hm @ np.array([K[0, 2], K[1, 2], 1.0])
-    col, row = (c[:2] / c[2] + 0.5) / s - 0.5  # resized-crop pixel → crop pixel (cv2.resize maps centres)
-    est = np.array([ortho.x_left_m + (c0 + col + 0.5) * ortho.res_m, ortho.y_top_m - (r0 + row + 0.5) * ortho.res_m])
+    est = _principal_point_xy_m(Hm, K, s, r0, c0, ortho)
     out.update(
         registered=True,
         estimate_xy_m=[float(est[0]), float(est[1])],
@@ -171,6 +151,44 @@ def register(
     if keep_matches:
         out["_draw"] = (frame_rgb, k1, crop, k2, [m for m, k in zip(good, mask.ravel()) if k])
     return out
+
+
+def _search_window_px(pts, truth, half_w_m: float, ortho: MapImage, margin_m: float) -> tuple:
+    """The map crop to search, (r0, r1, c0, c1) orthophoto pixels: the footprint's box widened by the margin."""
+    foot = pts[np.isfinite(pts[:, 0])]
+    x0, x1 = foot[:, 0].min() - margin_m, foot[:, 0].max() + margin_m
+    y0, y1 = foot[:, 1].min() - margin_m, foot[:, 1].max() + margin_m
+    if len(foot) < 5:  # a corner sees the sky: search a square of the frame's nominal width
+        x0, x1 = min(x0, truth[0] - half_w_m - margin_m), max(x1, truth[0] + half_w_m + margin_m)
+        y0, y1 = min(y0, truth[1] - half_w_m - margin_m), max(y1, truth[1] + half_w_m + margin_m)
+    H_map, W_map = ortho.height, ortho.width
+    c0 = int(np.clip(np.floor((x0 - ortho.x_left_m) / ortho.res_m), 0, W_map))
+    c1 = int(np.clip(np.ceil((x1 - ortho.x_left_m) / ortho.res_m), 0, W_map))
+    r0 = int(np.clip(np.floor((ortho.y_top_m - y1) / ortho.res_m), 0, H_map))
+    r1 = int(np.clip(np.ceil((ortho.y_top_m - y0) / ortho.res_m), 0, H_map))
+    return r0, r1, c0, c1
+
+
+def _ratio_matches(frame_rgb, crop, ratio: float) -> tuple:
+    """SIFT keypoints of frame and crop, and their matches passing Lowe's ratio test (None: too few keypoints)."""
+    sift = cv2.SIFT_create()
+    g1 = cv2.cvtColor(np.ascontiguousarray(frame_rgb), cv2.COLOR_RGB2GRAY)
+    g2 = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
+    k1, d1 = sift.detectAndCompute(g1, None)
+    k2, d2 = sift.detectAndCompute(g2, None)
+    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+        return k1, k2, None
+    good = [
+        m[0] for m in cv2.BFMatcher().knnMatch(d1, d2, k=2) if len(m) == 2 and m[0].distance < ratio * m[1].distance
+    ]
+    return k1, k2, good
+
+
+def _principal_point_xy_m(Hm, K, s: float, r0: int, c0: int, ortho: MapImage) -> np.ndarray:
+    """The frame's principal point mapped by the homography into the resized crop, as world (x, y), m."""
+    c = Hm @ np.array([K[0, 2], K[1, 2], 1.0])
+    col, row = (c[:2] / c[2] + 0.5) / s - 0.5  # resized-crop pixel → crop pixel (cv2.resize maps centres)
+    return np.array([ortho.x_left_m + (c0 + col + 0.5) * ortho.res_m, ortho.y_top_m - (r0 + row + 0.5) * ortho.res_m])
 
 
 def match_figure_image(draw) -> np.ndarray:

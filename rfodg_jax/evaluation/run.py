@@ -11,6 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from rfodg_jax.dataset.atomic import write_json_atomic
@@ -97,9 +98,37 @@ def _agg(values):
     }
 
 
-def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
-    """Evaluate the dataset at ``root``; returns {"out": folder, "metrics": dict, "failed": [check names]}."""
+def evaluate(root, cfg: EvalConfig | DictConfig | dict | None = None) -> dict:
+    """Evaluate the dataset at ``root``; returns {"out": folder, "metrics": dict, "failed": [check names]}.
+
+    ``cfg``: an :class:`EvalConfig`, or the ``evaluate`` group's settings as a config node or dict
+    (a job's ``cfg.evaluate``, or a few keys such as ``{"sift": {"frames_per_flight": 8}}``), or
+    None for the defaults."""
+    if not isinstance(cfg, EvalConfig):
+        cfg = EvalConfig.from_cfg(OmegaConf.create(cfg) if isinstance(cfg, dict) else cfg)
     t0 = time.time()
+    ctx = _open_evaluation(root, cfg)
+    ds, man, out = ctx["ds"], ctx["man"], ctx["out"]
+    res = _evaluate_flights(ctx, cfg)
+    checks = consistency.checks(res["parts"], man, ds.root, cfg.verify_checksums)
+    failed = [c.name for c in checks if not c.passed]
+    metrics = _metrics(ctx, cfg, res["flights"], checks, failed)
+    figures = {}
+    if cfg.plots:
+        from rfodg_jax.evaluation import plots
+
+        figures = plots.write_all(out, ds, metrics, res["overview"], res["profiles"], res["paths"], res["draws"])
+    metrics["figures"] = figures
+    metrics["wall_time_s"] = round(time.time() - t0, 2)
+    write_json_atomic(out / "metrics.json", _finite(metrics))
+    from rfodg_jax.evaluation import report
+
+    report.write_report(out / "report.md", metrics)
+    return {"out": out, "metrics": metrics, "failed": failed}
+
+
+def _open_evaluation(root, cfg: EvalConfig) -> dict:
+    """Open the dataset (schemas checked), clear the output folder, open the DEMs and orthophoto: the run's context."""
     ds = Dataset(root)
     man = ds.manifest
     for shard in ds.shard_paths:
@@ -123,6 +152,23 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
         if not ortho_tif.is_file():
             raise DatasetError(f"{ds.root}: the region orthophoto {ortho_tif} is missing")
         ortho = image_to_map.MapImage.open(ortho_tif)
+    return {
+        "ds": ds,
+        "man": man,
+        "out": out,
+        "frame": frame,
+        "hf": hf,
+        "dem_path": dem_path,
+        "dem_in_world": dem_in_world,
+        "dem_note": dem_note,
+        "sift_on": sift_on,
+        "ortho": ortho,
+    }
+
+
+def _evaluate_flights(ctx: dict, cfg: EvalConfig) -> dict:
+    """Evaluate every flight, read once, frames registering in a pool: flights, partials and what the plots draw."""
+    ds, man = ctx["ds"], ctx["man"]
     records = {f["flight_id"]: f for f in man["flights"]}
     ids = ds.flight_ids
     profile_ids = set(ids[: cfg.profile_plots]) if cfg.plots else set()
@@ -136,50 +182,9 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
             rec = records.get(fid)
             if rec is None:
                 raise DatasetError(f"{ds.root}: flight {fid} is in a shard but not in manifest.json's flights")
-            futures = []
-            if sift_on:  # frames register in the pool while this thread does the rest of the flight
-                keep = len(draws) < cfg.sift_figures and cfg.plots
-                futures = _register_frames(
-                    pool, ds, a, _frame_rows(a, cfg.sift_frames_per_flight), man, hf, ortho, cfg, keep
-                )
-            try:
-                al = reference.alignment(man, rec, a)
-            except reference.PlanError as e:
-                raise DatasetError(f"{ds.root}: {e}") from None
-            write_kml(
-                track_kml(f"{ds.root.name} flight {fid}", a, ds.row_rate_hz, cfg.kml_every_s),
-                out / "kml" / kml_name(fid),
-            )
-            try:
-                prof = elevation.profiles(a, man, frame, dem_path, dem_in_world)
-            except RasterError as e:
-                raise DatasetError(str(e)) from None
-            el = elevation.flight_metrics(prof)
-            parts.append((fid, consistency.flight_partials(a, man, hf, frame)))
-            regs = [f.result() for f in futures]
-            for r in regs:
-                d = r.pop("_draw", None)
-                if d is not None and len(draws) < cfg.sift_figures:
-                    draws.append((fid, r, d))
-            ok, rx, ry = _registered(regs)
-            flights.append(
-                {
-                    "flight_id": fid,
-                    "type": rec.get("type"),
-                    "crashed": bool(rec.get("crashed")),
-                    "kml": f"kml/{kml_name(fid)}",
-                    "alignment": al,
-                    "elevation": el,
-                    "image_to_map": {
-                        "frames": len(regs),
-                        "registered": len(ok),
-                        "precision": float(np.mean([r["precision"] for r in ok])) if ok else None,
-                        "rmse_x_m": rx,
-                        "rmse_y_m": ry,
-                        "frames_detail": regs,
-                    },
-                }
-            )
+            flight, part, prof = _evaluate_flight(ctx, cfg, pool, fid, a, rec, draws)
+            parts.append((fid, part))
+            flights.append(flight)
             stride = max(1, len(a["tx"]) // 2000)
             overview[fid] = (a["tx"][::stride].copy(), a["ty"][::stride].copy(), bool(rec.get("crashed")))
             if fid in profile_ids:
@@ -194,20 +199,78 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
-    checks = consistency.checks(parts, man, ds.root, cfg.verify_checksums)
-    failed = [c.name for c in checks if not c.passed]
+    return {
+        "flights": flights,
+        "parts": parts,
+        "profiles": profiles,
+        "paths": paths,
+        "overview": overview,
+        "draws": draws,
+    }
 
+
+def _evaluate_flight(ctx: dict, cfg: EvalConfig, pool, fid: int, a: dict, rec: dict, draws: list) -> tuple:
+    """One flight's alignment, KML, elevation, partials and frame registrations: (record, partials, profiles)."""
+    ds, man, hf, frame = ctx["ds"], ctx["man"], ctx["hf"], ctx["frame"]
+    futures = []
+    if ctx["sift_on"]:  # frames register in the pool while this thread does the rest of the flight
+        keep = len(draws) < cfg.sift_figures and cfg.plots
+        futures = _register_frames(
+            pool, ds, a, _frame_rows(a, cfg.sift_frames_per_flight), man, hf, ctx["ortho"], cfg, keep
+        )
+    try:
+        al = reference.alignment(man, rec, a)
+    except reference.PlanError as e:
+        raise DatasetError(f"{ds.root}: {e}") from None
+    write_kml(
+        track_kml(f"{ds.root.name} flight {fid}", a, ds.row_rate_hz, cfg.kml_every_s),
+        ctx["out"] / "kml" / kml_name(fid),
+    )
+    try:
+        prof = elevation.profiles(a, man, frame, ctx["dem_path"], ctx["dem_in_world"])
+    except RasterError as e:
+        raise DatasetError(str(e)) from None
+    el = elevation.flight_metrics(prof)
+    part = consistency.flight_partials(a, man, hf, frame)
+    regs = [f.result() for f in futures]
+    for r in regs:
+        d = r.pop("_draw", None)
+        if d is not None and len(draws) < cfg.sift_figures:
+            draws.append((fid, r, d))
+    ok, rx, ry = _registered(regs)
+    flight = {
+        "flight_id": fid,
+        "type": rec.get("type"),
+        "crashed": bool(rec.get("crashed")),
+        "kml": f"kml/{kml_name(fid)}",
+        "alignment": al,
+        "elevation": el,
+        "image_to_map": {
+            "frames": len(regs),
+            "registered": len(ok),
+            "precision": float(np.mean([r["precision"] for r in ok])) if ok else None,
+            "rmse_x_m": rx,
+            "rmse_y_m": ry,
+            "frames_detail": regs,
+        },
+    }
+    return flight, part, prof
+
+
+def _metrics(ctx: dict, cfg: EvalConfig, flights: list, checks: list, failed: list) -> dict:
+    """metrics.json's content, less figures and wall time: settings, paper ranges, aggregates, checks, flights."""
+    man = ctx["man"]
     all_regs = [r for f in flights for r in f["image_to_map"]["frames_detail"]]
     ok, rx, ry = _registered(all_regs)
-    metrics = {
-        "dataset": str(ds.root),
+    return {
+        "dataset": str(ctx["ds"].root),
         "evaluated_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "evaluator": engine_info(),
         "dataset_engine": man.get("engine"),
         "fingerprint": man.get("fingerprint"),
         "settings": {
-            "dem": str(dem_path),
-            "dem_note": dem_note,
+            "dem": str(ctx["dem_path"]),
+            "dem_note": ctx["dem_note"],
             "sift_frames_per_flight": cfg.sift_frames_per_flight,
             "sift": {
                 "ratio": cfg.sift.ratio,
@@ -239,25 +302,13 @@ def evaluate(root, cfg: EvalConfig = EvalConfig()) -> dict:
                 "rmse_y_m": ry,
                 "failures": _failure_reasons(all_regs),
             }
-            if sift_on
+            if ctx["sift_on"]
             else None,
         },
         "checks": [c.as_dict() for c in checks],
         "checks_failed": failed,
         "flights": flights,
     }
-    figures = {}
-    if cfg.plots:
-        from rfodg_jax.evaluation import plots
-
-        figures = plots.write_all(out, ds, metrics, overview, profiles, paths, draws)
-    metrics["figures"] = figures
-    metrics["wall_time_s"] = round(time.time() - t0, 2)
-    write_json_atomic(out / "metrics.json", _finite(metrics))
-    from rfodg_jax.evaluation import report
-
-    report.write_report(out / "report.md", metrics)
-    return {"out": out, "metrics": metrics, "failed": failed}
 
 
 def _registered(regs) -> tuple:

@@ -80,11 +80,6 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
     if plugin is None:
         raise DatasetError(f"unknown rosbag storage {storage!r}: use mcap or sqlite3")
     ts = get_typestore(TYPESTORE)
-    T = ts.types
-    Vec3, Quat = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
-    Point, Pose = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Pose"]
-    Transform, TfStamped = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/TransformStamped"]
-    TFMessage = T["tf2_msgs/msg/TFMessage"]
     a = ds.flight_arrays(flight_id)
     m = ds.manifest
     imu, gps, baro, lidar, cam = (m["sensors"][k] for k in ("imu", "gps", "baro", "lidar", "camera"))
@@ -99,204 +94,252 @@ def write_flight_bag(ds: Dataset, flight_id: int, path, storage: str = "mcap") -
     tmp.parent.mkdir(parents=True)
     with Writer(tmp, version=8, storage_plugin=plugin) as w:
         bag = _Bag(w, ts)
-        # /tf_static: every mount, once, at t = 0.
-        statics = []
-        for f in m["tf"]:
-            qw, qx, qy, qz = (float(v) for v in rpy_to_quat_wxyz(*f["rotation_rpy"]))
-            statics.append(
-                TfStamped(
-                    header=bag.header(0.0, f["parent"]),
-                    child_frame_id=f["child"],
-                    transform=Transform(
-                        translation=Vec3(x=f["translation"][0], y=f["translation"][1], z=f["translation"][2]),
-                        rotation=Quat(x=qx, y=qy, z=qz, w=qw),
-                    ),
-                )
-            )
-        bag.write("/tf_static", "tf2_msgs/msg/TFMessage", TFMessage(transforms=statics), 0.0, latched=True)
-
-        t = a["timestamp"]
-        Imu = T["sensor_msgs/msg/Imu"]
-        acc_var, gyr_var = imu["accel_noise_sigma_mps2"] ** 2, imu["gyro_noise_sigma_radps"] ** 2
-        for i in sample_rows(a["imu_stamp"]):
-            bag.write(
-                "/imu/data",
-                "sensor_msgs/msg/Imu",
-                Imu(
-                    header=bag.header(a["imu_stamp"][i], imu.get("frame_id", "imu_link")),
-                    orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0),
-                    orientation_covariance=np.r_[-1.0, np.zeros(8)],
-                    angular_velocity=Vec3(
-                        x=float(a["angular_vel_x"][i]), y=float(a["angular_vel_y"][i]), z=float(a["angular_vel_z"][i])
-                    ),
-                    angular_velocity_covariance=np.diag([gyr_var] * 3).ravel(),
-                    linear_acceleration=Vec3(
-                        x=float(a["linear_acc_x"][i]), y=float(a["linear_acc_y"][i]), z=float(a["linear_acc_z"][i])
-                    ),
-                    linear_acceleration_covariance=np.diag([acc_var] * 3).ravel(),
-                ),
-                a["imu_stamp"][i],
-            )
-
-        Fix, Status = T["sensor_msgs/msg/NavSatFix"], T["sensor_msgs/msg/NavSatStatus"]
-        hv, vv = gps["horizontal_sigma_m"] ** 2, gps["vertical_sigma_m"] ** 2
-        for i in sample_rows(a["gps_stamp"]):
-            ok = bool(np.isfinite(a["latitude"][i]))
-            bag.write(
-                "/gps/fix",
-                "sensor_msgs/msg/NavSatFix",
-                Fix(
-                    header=bag.header(a["gps_stamp"][i], gps.get("frame_id", "gps_link")),
-                    status=Status(status=0 if ok else -1, service=1),
-                    latitude=float(a["latitude"][i]),
-                    longitude=float(a["longitude"][i]),
-                    altitude=float(a["gps_altitude"][i]),
-                    position_covariance=np.diag([hv, hv, vv]).ravel(),
-                    position_covariance_type=2,
-                ),
-                a["gps_stamp"][i],
-            )
-
-        Pressure = T["sensor_msgs/msg/FluidPressure"]
-        for i in sample_rows(a["baro_stamp"]):
-            p = float(a["baro_pressure"][i])
-            temp = ISA_T0_K - ISA_LAPSE_K_PER_M * float(a["gt_amsl"][i])  # ISA: dp/dh = −ρ g, for the variance only
-            sigma_pa = p / (ISA_R_AIR_J_PER_KG_K * temp) * ISA_G0_MPS2 * baro["altitude_noise_sigma_m"]
-            bag.write(
-                "/baro/pressure",
-                "sensor_msgs/msg/FluidPressure",
-                Pressure(header=bag.header(a["baro_stamp"][i], "base_link"), fluid_pressure=p, variance=sigma_pa**2),
-                a["baro_stamp"][i],
-            )
-
-        Range = T["sensor_msgs/msg/Range"]
-        for i in sample_rows(a["lidar_stamp"]):
-            r = float(a["lidar_range"][i])
-            bag.write(
-                "/lidar/range",
-                "sensor_msgs/msg/Range",
-                Range(
-                    header=bag.header(a["lidar_stamp"][i], lidar.get("frame_id", "lidar_link")),
-                    radiation_type=1,
-                    field_of_view=0.01,
-                    min_range=float(lidar["min_range_m"]),
-                    max_range=float(lidar["max_range_m"]),
-                    range=r if math.isfinite(r) else math.inf,
-                ),
-                a["lidar_stamp"][i],
-            )
-
-        Image, Info = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CameraInfo"]
-        RoI = T["sensor_msgs/msg/RegionOfInterest"]
-        ci = cam["camera_info"]
-        frame = "camera_optical_frame"
-        for i in np.flatnonzero([n is not None for n in a["image_name"]]):
-            rgb = ds.image(a["image_name"][i])
-            h, wd = rgb.shape[:2]
-            bag.write(
-                "/camera/image_raw",
-                "sensor_msgs/msg/Image",
-                Image(
-                    header=bag.header(t[i], frame),
-                    height=h,
-                    width=wd,
-                    encoding="rgb8",
-                    is_bigendian=0,
-                    step=3 * wd,
-                    data=np.ascontiguousarray(rgb).ravel(),
-                ),
-                t[i],
-            )
-            bag.write(
-                "/camera/camera_info",
-                "sensor_msgs/msg/CameraInfo",
-                Info(
-                    header=bag.header(t[i], frame),
-                    height=ci["height"],
-                    width=ci["width"],
-                    distortion_model=ci["distortion_model"],
-                    d=np.asarray(ci["D"], float),
-                    k=np.asarray(ci["K"], float),
-                    r=np.asarray(ci["R"], float),
-                    p=np.asarray(ci["P"], float),
-                    binning_x=0,
-                    binning_y=0,
-                    roi=RoI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
-                ),
-                t[i],
-            )
-            if "depth_name" in a and a["depth_name"][i] is not None:
-                d = ds.image(a["depth_name"][i]).astype("<u2")
-                bag.write(
-                    "/camera/depth/image_raw",
-                    "sensor_msgs/msg/Image",
-                    Image(
-                        header=bag.header(t[i], frame),
-                        height=d.shape[0],
-                        width=d.shape[1],
-                        encoding="16UC1",
-                        is_bigendian=0,
-                        step=2 * d.shape[1],
-                        data=np.frombuffer(d.tobytes(), np.uint8),
-                    ),
-                    t[i],
-                )
-
-        Odom = T["nav_msgs/msg/Odometry"]
-        PoseCov, TwistCov, Twist = (
-            T["geometry_msgs/msg/PoseWithCovariance"],
-            T["geometry_msgs/msg/TwistWithCovariance"],
-            T["geometry_msgs/msg/Twist"],
-        )
-        qw, qx, qy, qz = a["qw"], a["qx"], a["qy"], a["qz"]
-        # Odometry's twist is in the child frame (base_link): Rᵀ v for every row at once.
-        R = rotations(a)
-        v_body = np.einsum("nij,ni->nj", R, np.stack([a["vel_x"], a["vel_y"], a["vel_z"]], -1).astype(np.float64))
-        for i in range(len(t)):
-            q = Quat(x=float(qx[i]), y=float(qy[i]), z=float(qz[i]), w=float(qw[i]))
-            pos = (float(a["tx"][i]), float(a["ty"][i]), float(a["tz"][i]))
-            bag.write(
-                "/tf",
-                "tf2_msgs/msg/TFMessage",
-                TFMessage(
-                    transforms=[
-                        TfStamped(
-                            header=bag.header(t[i], WORLD),
-                            child_frame_id="base_link",
-                            transform=Transform(translation=Vec3(x=pos[0], y=pos[1], z=pos[2]), rotation=q),
-                        )
-                    ]
-                ),
-                t[i],
-            )
-            v_b = v_body[i]
-            bag.write(
-                "/ground_truth/odom",
-                "nav_msgs/msg/Odometry",
-                Odom(
-                    header=bag.header(t[i], WORLD),
-                    child_frame_id="base_link",
-                    pose=PoseCov(
-                        pose=Pose(position=Point(x=pos[0], y=pos[1], z=pos[2]), orientation=q), covariance=np.zeros(36)
-                    ),
-                    twist=TwistCov(
-                        twist=Twist(
-                            linear=Vec3(x=float(v_b[0]), y=float(v_b[1]), z=float(v_b[2])),
-                            angular=Vec3(
-                                x=float(a["gt_angular_vel_x"][i]),
-                                y=float(a["gt_angular_vel_y"][i]),
-                                z=float(a["gt_angular_vel_z"][i]),
-                            ),
-                        ),
-                        covariance=np.zeros(36),
-                    ),
-                ),
-                t[i],
-            )
+        _write_tf_static(bag, m["tf"])
+        _write_imu(bag, a, imu)
+        _write_gps(bag, a, gps)
+        _write_baro(bag, a, baro)
+        _write_lidar(bag, a, lidar)
+        _write_camera(bag, ds, a, cam)
+        _write_truth(bag, a)
         counts = dict(bag.counts)
     tmp.rename(path)  # the bag is complete or absent
     tmp.parent.rmdir()
     return counts
+
+
+def _write_tf_static(bag: _Bag, mounts: list) -> None:
+    """/tf_static: every mount of manifest.json's tf, once, at t = 0 (latched)."""
+    T = bag.ts.types
+    Vec3, Quat = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    Transform, TfStamped = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/TransformStamped"]
+    TFMessage = T["tf2_msgs/msg/TFMessage"]
+    # /tf_static: every mount, once, at t = 0.
+    statics = []
+    for f in mounts:
+        qw, qx, qy, qz = (float(v) for v in rpy_to_quat_wxyz(*f["rotation_rpy"]))
+        statics.append(
+            TfStamped(
+                header=bag.header(0.0, f["parent"]),
+                child_frame_id=f["child"],
+                transform=Transform(
+                    translation=Vec3(x=f["translation"][0], y=f["translation"][1], z=f["translation"][2]),
+                    rotation=Quat(x=qx, y=qy, z=qz, w=qw),
+                ),
+            )
+        )
+    bag.write("/tf_static", "tf2_msgs/msg/TFMessage", TFMessage(transforms=statics), 0.0, latched=True)
+
+
+def _write_imu(bag: _Bag, a: dict, imu: dict) -> None:
+    """/imu/data: a sensor_msgs/Imu per IMU sample, without orientation."""
+    T = bag.ts.types
+    Vec3, Quat = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    Imu = T["sensor_msgs/msg/Imu"]
+    acc_var, gyr_var = imu["accel_noise_sigma_mps2"] ** 2, imu["gyro_noise_sigma_radps"] ** 2
+    for i in sample_rows(a["imu_stamp"]):
+        bag.write(
+            "/imu/data",
+            "sensor_msgs/msg/Imu",
+            Imu(
+                header=bag.header(a["imu_stamp"][i], imu.get("frame_id", "imu_link")),
+                orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0),
+                orientation_covariance=np.r_[-1.0, np.zeros(8)],
+                angular_velocity=Vec3(
+                    x=float(a["angular_vel_x"][i]), y=float(a["angular_vel_y"][i]), z=float(a["angular_vel_z"][i])
+                ),
+                angular_velocity_covariance=np.diag([gyr_var] * 3).ravel(),
+                linear_acceleration=Vec3(
+                    x=float(a["linear_acc_x"][i]), y=float(a["linear_acc_y"][i]), z=float(a["linear_acc_z"][i])
+                ),
+                linear_acceleration_covariance=np.diag([acc_var] * 3).ravel(),
+            ),
+            a["imu_stamp"][i],
+        )
+
+
+def _write_gps(bag: _Bag, a: dict, gps: dict) -> None:
+    """/gps/fix: a sensor_msgs/NavSatFix per GPS sample (NO_FIX in a dropout)."""
+    T = bag.ts.types
+    Fix, Status = T["sensor_msgs/msg/NavSatFix"], T["sensor_msgs/msg/NavSatStatus"]
+    hv, vv = gps["horizontal_sigma_m"] ** 2, gps["vertical_sigma_m"] ** 2
+    for i in sample_rows(a["gps_stamp"]):
+        ok = bool(np.isfinite(a["latitude"][i]))
+        bag.write(
+            "/gps/fix",
+            "sensor_msgs/msg/NavSatFix",
+            Fix(
+                header=bag.header(a["gps_stamp"][i], gps.get("frame_id", "gps_link")),
+                status=Status(status=0 if ok else -1, service=1),
+                latitude=float(a["latitude"][i]),
+                longitude=float(a["longitude"][i]),
+                altitude=float(a["gps_altitude"][i]),
+                position_covariance=np.diag([hv, hv, vv]).ravel(),
+                position_covariance_type=2,
+            ),
+            a["gps_stamp"][i],
+        )
+
+
+def _write_baro(bag: _Bag, a: dict, baro: dict) -> None:
+    """/baro/pressure: a sensor_msgs/FluidPressure per barometer sample, its variance in Pa²."""
+    Pressure = bag.ts.types["sensor_msgs/msg/FluidPressure"]
+    for i in sample_rows(a["baro_stamp"]):
+        p = float(a["baro_pressure"][i])
+        temp = ISA_T0_K - ISA_LAPSE_K_PER_M * float(a["gt_amsl"][i])  # ISA: dp/dh = −ρ g, for the variance only
+        sigma_pa = p / (ISA_R_AIR_J_PER_KG_K * temp) * ISA_G0_MPS2 * baro["altitude_noise_sigma_m"]
+        bag.write(
+            "/baro/pressure",
+            "sensor_msgs/msg/FluidPressure",
+            Pressure(header=bag.header(a["baro_stamp"][i], "base_link"), fluid_pressure=p, variance=sigma_pa**2),
+            a["baro_stamp"][i],
+        )
+
+
+def _write_lidar(bag: _Bag, a: dict, lidar: dict) -> None:
+    """/lidar/range: a sensor_msgs/Range per LiDAR sample, +inf without a return."""
+    Range = bag.ts.types["sensor_msgs/msg/Range"]
+    for i in sample_rows(a["lidar_stamp"]):
+        r = float(a["lidar_range"][i])
+        bag.write(
+            "/lidar/range",
+            "sensor_msgs/msg/Range",
+            Range(
+                header=bag.header(a["lidar_stamp"][i], lidar.get("frame_id", "lidar_link")),
+                radiation_type=1,
+                field_of_view=0.01,
+                min_range=float(lidar["min_range_m"]),
+                max_range=float(lidar["max_range_m"]),
+                range=r if math.isfinite(r) else math.inf,
+            ),
+            a["lidar_stamp"][i],
+        )
+
+
+def _write_camera(bag: _Bag, ds: Dataset, a: dict, cam: dict) -> None:
+    """/camera/image_raw and /camera/camera_info per frame, and /camera/depth/image_raw where depth was rendered."""
+    T = bag.ts.types
+    Image, Info = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CameraInfo"]
+    RoI = T["sensor_msgs/msg/RegionOfInterest"]
+    t = a["timestamp"]
+    ci = cam["camera_info"]
+    frame = "camera_optical_frame"
+    for i in np.flatnonzero([n is not None for n in a["image_name"]]):
+        rgb = ds.image(a["image_name"][i])
+        h, wd = rgb.shape[:2]
+        bag.write(
+            "/camera/image_raw",
+            "sensor_msgs/msg/Image",
+            Image(
+                header=bag.header(t[i], frame),
+                height=h,
+                width=wd,
+                encoding="rgb8",
+                is_bigendian=0,
+                step=3 * wd,
+                data=np.ascontiguousarray(rgb).ravel(),
+            ),
+            t[i],
+        )
+        bag.write(
+            "/camera/camera_info",
+            "sensor_msgs/msg/CameraInfo",
+            Info(
+                header=bag.header(t[i], frame),
+                height=ci["height"],
+                width=ci["width"],
+                distortion_model=ci["distortion_model"],
+                d=np.asarray(ci["D"], float),
+                k=np.asarray(ci["K"], float),
+                r=np.asarray(ci["R"], float),
+                p=np.asarray(ci["P"], float),
+                binning_x=0,
+                binning_y=0,
+                roi=RoI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+            ),
+            t[i],
+        )
+        if "depth_name" in a and a["depth_name"][i] is not None:
+            _write_depth(bag, ds.image(a["depth_name"][i]).astype("<u2"), t[i], frame)
+
+
+def _write_depth(bag: _Bag, d, t_s: float, frame: str) -> None:
+    """/camera/depth/image_raw: one 16UC1 depth frame (the dataset's depth scale)."""
+    Image = bag.ts.types["sensor_msgs/msg/Image"]
+    bag.write(
+        "/camera/depth/image_raw",
+        "sensor_msgs/msg/Image",
+        Image(
+            header=bag.header(t_s, frame),
+            height=d.shape[0],
+            width=d.shape[1],
+            encoding="16UC1",
+            is_bigendian=0,
+            step=2 * d.shape[1],
+            data=np.frombuffer(d.tobytes(), np.uint8),
+        ),
+        t_s,
+    )
+
+
+def _write_truth(bag: _Bag, a: dict) -> None:
+    """/tf (world → base_link) and /ground_truth/odom (twist in base_link): the true pose, every row."""
+    T = bag.ts.types
+    Vec3, Quat = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    Point, Pose = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Pose"]
+    Transform, TfStamped = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/TransformStamped"]
+    TFMessage = T["tf2_msgs/msg/TFMessage"]
+    t = a["timestamp"]
+    Odom = T["nav_msgs/msg/Odometry"]
+    PoseCov, TwistCov, Twist = (
+        T["geometry_msgs/msg/PoseWithCovariance"],
+        T["geometry_msgs/msg/TwistWithCovariance"],
+        T["geometry_msgs/msg/Twist"],
+    )
+    qw, qx, qy, qz = a["qw"], a["qx"], a["qy"], a["qz"]
+    # Odometry's twist is in the child frame (base_link): Rᵀ v for every row at once.
+    R = rotations(a)
+    v_body = np.einsum("nij,ni->nj", R, np.stack([a["vel_x"], a["vel_y"], a["vel_z"]], -1).astype(np.float64))
+    for i in range(len(t)):
+        q = Quat(x=float(qx[i]), y=float(qy[i]), z=float(qz[i]), w=float(qw[i]))
+        pos = (float(a["tx"][i]), float(a["ty"][i]), float(a["tz"][i]))
+        bag.write(
+            "/tf",
+            "tf2_msgs/msg/TFMessage",
+            TFMessage(
+                transforms=[
+                    TfStamped(
+                        header=bag.header(t[i], WORLD),
+                        child_frame_id="base_link",
+                        transform=Transform(translation=Vec3(x=pos[0], y=pos[1], z=pos[2]), rotation=q),
+                    )
+                ]
+            ),
+            t[i],
+        )
+        v_b = v_body[i]
+        bag.write(
+            "/ground_truth/odom",
+            "nav_msgs/msg/Odometry",
+            Odom(
+                header=bag.header(t[i], WORLD),
+                child_frame_id="base_link",
+                pose=PoseCov(
+                    pose=Pose(position=Point(x=pos[0], y=pos[1], z=pos[2]), orientation=q), covariance=np.zeros(36)
+                ),
+                twist=TwistCov(
+                    twist=Twist(
+                        linear=Vec3(x=float(v_b[0]), y=float(v_b[1]), z=float(v_b[2])),
+                        angular=Vec3(
+                            x=float(a["gt_angular_vel_x"][i]),
+                            y=float(a["gt_angular_vel_y"][i]),
+                            z=float(a["gt_angular_vel_z"][i]),
+                        ),
+                    ),
+                    covariance=np.zeros(36),
+                ),
+            ),
+            t[i],
+        )
 
 
 def export_rosbag(ds: Dataset, out_dir, flight_ids=None, storage: str = "mcap") -> dict:

@@ -8,11 +8,9 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from rfodg_jax.core import schema
 from rfodg_jax.core.config import CONF_PATH
 
 CONF_DIR = str(CONF_PATH)
-schema.register()  # the groups' structured configs, before Hydra composes
 log = logging.getLogger("rfodg_jax")
 
 

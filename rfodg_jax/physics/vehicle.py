@@ -75,7 +75,7 @@ class QuadrotorParams:
 
 @dataclasses.dataclass(frozen=True)
 class HfieldGeometry:
-    """MuJoCo hfield placement for a south-up grid (see NOTES-mjx.md)."""
+    """MuJoCo hfield placement for a south-up grid (docs/mjx-notes.md)."""
 
     nrow: int
     ncol: int

@@ -33,7 +33,7 @@ def march_form(cfg: RenderConfig) -> str:
     """The ray-march loop form (:func:`rfodg_jax.core.heightfield.ray_cast`) for ``render.march``;
     auto: ``early_exit`` on a CPU (a frame's rays stop marching once all have hit), ``unrolled``
     on a GPU (one fused pass per ray; a loop keeps every ray's state in device memory between
-    turns). README: Performance has both measured."""
+    turns). docs/rendering.md has both measured."""
     if cfg.march == "auto":
         return "early_exit" if jax.default_backend() == "cpu" else "unrolled"
     return cfg.march

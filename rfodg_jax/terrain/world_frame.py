@@ -1,6 +1,6 @@
 """The world frame and geodesy: local transverse Mercator centred on the region, WGS84 via pyproj.
 
-World frame (DESIGN.md): x = east, y = north in metres of a transverse-Mercator projection whose
+World frame (docs/terrain.md): x = east, y = north in metres of a transverse-Mercator projection whose
 origin is the region centre (scale 1, no false easting/northing), z = height above mean sea level
 in metres (the DEM's vertical datum). Conversions run on the host in float64.
 """

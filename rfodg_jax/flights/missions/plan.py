@@ -128,6 +128,47 @@ def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
     hf = region.heightfield()
     frame = region.frame
     wps = m.waypoints
+    geo = _mission_geometry(mc, m, hf, frame)
+    hx, hy = geo["home_xy_m"]
+
+    speed0 = mc.speed_mps or m.speed_mps or 5.0
+    paths, recs, mean_agl, min_agl = [], [], [], []
+    for fid in np.asarray(flight_ids, np.int64):
+        var = _flight_variation(mc, seed, fid)
+        hx_f, hy_f = hx + var["offset_xy_m"][0], hy + var["offset_xy_m"][1]
+        home_ground = float(_h(hf, hx_f, hy_f))
+        plan_home_amsl = m.home_amsl_m if m.home_amsl_m is not None else home_ground
+        amsl_shift = home_ground - plan_home_amsl if mc.relocate else 0.0
+        fl = {**var, "home_xy_m": (hx_f, hy_f), "home_ground_m": home_ground, "amsl_shift_m": amsl_shift}
+        wp = _flight_waypoints(mc, wps, geo, fl, hf, speed0)
+        P = np.asarray(wp["pts"])
+        _check_in_dem(mc, m, region, geo, P, fid)
+        try:
+            p = mpath.build_path(P, wp["holds"], wp["speeds"], mc.max_speed_mps, mc.max_accel_mps2, mc.stop_s)
+        except ValueError as err:
+            raise MissionError(f"{m.source}: {err}") from None
+        ts = np.linspace(0, p["duration_s"], max(100, int(p["duration_s"] * 2)))
+        q = mpath.evaluate(p["breaks_s"], p["coef_m"], ts)
+        agl = q[:, 2] - _h(hf, q[:, 0], q[:, 1])
+        mean_agl.append(float(agl.mean()))
+        min_agl.append(float(agl.min()))
+        paths.append(p)
+        recs.append(_flight_record(m, p, P, wp, fl, (min_agl[-1], mean_agl[-1]), seed, fid, frame))
+    info = {"mean_agl_m": np.asarray(mean_agl), "min_agl_m": np.asarray(min_agl)}
+    block = {
+        "file": m.source,
+        "relocated": mc.relocate,
+        "home_world_m": [hx, hy],
+        "warnings": m.warnings,
+        "plan_home_wgs84": [geo["home_lon"], geo["home_lat"], m.home_amsl_m],
+        "config": dataclasses.asdict(mc),
+    }
+    return paths, info, recs, block
+
+
+def _mission_geometry(mc: MissionConfig, m, hf, frame) -> dict:
+    """The mission's home, its waypoints' lat/lon and their metres east/north of home, and the DEM's bounds (m)."""
+    wps = m.waypoints
     # Home: the plan's, else the first waypoint with a position.
     first = next(w for w in wps if not math.isnan(w.lat_deg))
     home_lat = m.home_lat_deg if m.home_lat_deg is not None else first.lat_deg
@@ -145,112 +186,118 @@ def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
         e, n = wx - hx, wy - hy
     e = np.where(np.isnan(lat), np.nan, e)
     n = np.where(np.isnan(lat), np.nan, n)
-
-    speed0 = mc.speed_mps or m.speed_mps or 5.0
-    paths, recs, mean_agl, min_agl = [], [], [], []
-    for fid in np.asarray(flight_ids, np.int64):
-        k = jax.random.split(jax.random.fold_in(flight_key(seed, int(fid)), 0x3155), 5)
-        u = [float(jax.random.uniform(kk)) for kk in k]
-        rot = math.radians(mc.rotate_deg[0] + u[0] * (mc.rotate_deg[1] - mc.rotate_deg[0]))
-        scale = mc.speed_scale[0] + u[1] * (mc.speed_scale[1] - mc.speed_scale[0])
-        r, a = mc.offset_m * math.sqrt(u[2]), 2 * math.pi * u[3]
-        dalt = mc.altitude_offset_m[0] + u[4] * (mc.altitude_offset_m[1] - mc.altitude_offset_m[0])
-        ox, oy = r * math.cos(a), r * math.sin(a)
-        c, s = math.cos(rot), math.sin(rot)
-        hx_f, hy_f = hx + ox, hy + oy
-        home_ground = float(_h(hf, hx_f, hy_f))
-        plan_home_amsl = m.home_amsl_m if m.home_amsl_m is not None else home_ground
-        amsl_shift = home_ground - plan_home_amsl if mc.relocate else 0.0
-        pts, holds, speeds, kinds = [], [], [], []
-        cur_speed = speed0
-        for i, w in enumerate(wps):
-            if w.speed_mps:
-                cur_speed = w.speed_mps
-            if w.kind == "rtl" or (math.isnan(e[i]) and w.kind == "land"):
-                px, py = (hx_f, hy_f) if w.kind == "rtl" else (pts[-1][0], pts[-1][1])
-            else:
-                px, py = hx_f + c * e[i] - s * n[i], hy_f + s * e[i] + c * n[i]
-            if w.kind == "rtl":
-                pz = pts[-1][2] if pts else home_ground + 30.0
-            elif w.alt_ref == RELATIVE:
-                pz = home_ground + w.alt_m
-            elif w.alt_ref == AMSL:
-                pz = w.alt_m + amsl_shift
-            else:
-                pz = float(_h(hf, px, py)) + w.alt_m
-            pz += dalt
-            if w.kind in ("land", "rtl"):
-                if w.kind == "land" and pts:
-                    pts.append((px, py, pts[-1][2]))  # fly there at the current height, then descend
-                    holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("waypoint")
-                if w.kind == "rtl" and pts:
-                    pts.append((px, py, pz))
-                    holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("rtl")
-                pz = float(_h(hf, px, py)) + mc.land_agl_m
-            pts.append((px, py, pz))
-            holds.append(w.hold_s)
-            speeds.append((cur_speed if w.kind not in ("land", "rtl") else min(cur_speed, 1.5)) * scale)
-            kinds.append(w.kind)
-            if w.kind in ("land", "rtl"):
-                break  # the flight ends on the ground's doorstep
-        P = np.asarray(pts)
-        pad = mc.margin_m
-        out = (P[:, 0] < x0 + pad) | (P[:, 0] > x1 - pad) | (P[:, 1] < y0 + pad) | (P[:, 1] > y1 - pad)
-        if out.any():
-            lon_m, lat_m = frame.to_wgs84(P[:, 0], P[:, 1]) if mc.relocate else (lon, lat)
-            rb = region.bounds_wgs84()
-            raise MissionError(
-                f"{m.source}: flight {int(fid)} leaves the loaded DEM ({int(out.sum())} of {len(P)} waypoints outside, "
-                f"margin {pad:g} m): mission spans lon {np.nanmin(lon_m):.5f}..{np.nanmax(lon_m):.5f}, lat "
-                f"{np.nanmin(lat_m):.5f}..{np.nanmax(lat_m):.5f}; the DEM covers lon {rb[0]:.5f}..{rb[2]:.5f}, lat "
-                f"{rb[1]:.5f}..{rb[3]:.5f}. Load a DEM that covers it, or set mission.relocate=true to fly it over "
-                "this region's centre"
-            )
-        try:
-            p = mpath.build_path(P, holds, speeds, mc.max_speed_mps, mc.max_accel_mps2, mc.stop_s)
-        except ValueError as err:
-            raise MissionError(f"{m.source}: {err}") from None
-        ts = np.linspace(0, p["duration_s"], max(100, int(p["duration_s"] * 2)))
-        q = mpath.evaluate(p["breaks_s"], p["coef_m"], ts)
-        agl = q[:, 2] - _h(hf, q[:, 0], q[:, 1])
-        mean_agl.append(float(agl.mean()))
-        min_agl.append(float(agl.min()))
-        paths.append(p)
-        lon_w, lat_w = frame.to_wgs84(P[:, 0], P[:, 1])
-        recs.append(
-            {
-                "type": "mission",
-                "mission_file": m.source,
-                "duration": p["duration_s"],
-                "waypoints_world": [[float(v) for v in row] for row in P],  # unrounded: the reference rebuilds exactly
-                "waypoints_wgs84": [[float(a), float(b), round(float(z), 3)] for a, b, z in zip(lon_w, lat_w, P[:, 2])],
-                "waypoint_kinds": kinds,
-                "holds_s": [float(h) for h in holds],
-                "speeds_mps": [float(v) for v in speeds],
-                "peak_speed_mps": p["peak_speed_mps"],
-                "peak_accel_mps2": p["peak_accel_mps2"],
-                "offset_m": [ox, oy],
-                "rotation_deg": math.degrees(rot),
-                "speed_scale": scale,
-                "altitude_offset_m": dalt,
-                "planned_min_agl_m": min_agl[-1],
-                "planned_mean_agl_m": mean_agl[-1],
-                "reference": "piecewise polynomial (quintic position, cubic yaw) through the waypoints; see "
-                "README: Missions",
-                "seed": {
-                    "seed": int(seed),
-                    "flight_id": int(fid),
-                    "key": "jax.random.fold_in(PRNGKey(seed), flight_id)",
-                },
-            }
-        )
-    info = {"mean_agl_m": np.asarray(mean_agl), "min_agl_m": np.asarray(min_agl)}
-    block = {
-        "file": m.source,
-        "relocated": mc.relocate,
-        "home_world_m": [hx, hy],
-        "warnings": m.warnings,
-        "plan_home_wgs84": [home_lon, home_lat, m.home_amsl_m],
-        "config": dataclasses.asdict(mc),
+    return {
+        "home_lat": home_lat,
+        "home_lon": home_lon,
+        "lat": lat,
+        "lon": lon,
+        "bounds_m": (x0, y0, x1, y1),
+        "home_xy_m": (hx, hy),
+        "east_m": e,
+        "north_m": n,
     }
-    return paths, info, recs, block
+
+
+def _flight_variation(mc: MissionConfig, seed: int, fid) -> dict:
+    """This flight's random rotation (rad), speed scale, offset (m) and altitude offset (m), drawn from its key."""
+    k = jax.random.split(jax.random.fold_in(flight_key(seed, int(fid)), 0x3155), 5)
+    u = [float(jax.random.uniform(kk)) for kk in k]
+    rot = math.radians(mc.rotate_deg[0] + u[0] * (mc.rotate_deg[1] - mc.rotate_deg[0]))
+    scale = mc.speed_scale[0] + u[1] * (mc.speed_scale[1] - mc.speed_scale[0])
+    r, a = mc.offset_m * math.sqrt(u[2]), 2 * math.pi * u[3]
+    dalt = mc.altitude_offset_m[0] + u[4] * (mc.altitude_offset_m[1] - mc.altitude_offset_m[0])
+    ox, oy = r * math.cos(a), r * math.sin(a)
+    return {"rot_rad": rot, "speed_scale": scale, "offset_xy_m": (ox, oy), "altitude_offset_m": dalt}
+
+
+def _flight_waypoints(mc: MissionConfig, wps, geo: dict, fl: dict, hf, speed0_mps: float) -> dict:
+    """The flight's waypoints in the world (m), with their holds (s), speeds (m/s) and kinds, up to the landing."""
+    e, n = geo["east_m"], geo["north_m"]
+    hx_f, hy_f = fl["home_xy_m"]
+    home_ground, amsl_shift = fl["home_ground_m"], fl["amsl_shift_m"]
+    scale, dalt = fl["speed_scale"], fl["altitude_offset_m"]
+    c, s = math.cos(fl["rot_rad"]), math.sin(fl["rot_rad"])
+    pts, holds, speeds, kinds = [], [], [], []
+    cur_speed = speed0_mps
+    for i, w in enumerate(wps):
+        if w.speed_mps:
+            cur_speed = w.speed_mps
+        if w.kind == "rtl" or (math.isnan(e[i]) and w.kind == "land"):
+            px, py = (hx_f, hy_f) if w.kind == "rtl" else (pts[-1][0], pts[-1][1])
+        else:
+            px, py = hx_f + c * e[i] - s * n[i], hy_f + s * e[i] + c * n[i]
+        if w.kind == "rtl":
+            pz = pts[-1][2] if pts else home_ground + 30.0
+        elif w.alt_ref == RELATIVE:
+            pz = home_ground + w.alt_m
+        elif w.alt_ref == AMSL:
+            pz = w.alt_m + amsl_shift
+        else:
+            pz = float(_h(hf, px, py)) + w.alt_m
+        pz += dalt
+        if w.kind in ("land", "rtl"):
+            if w.kind == "land" and pts:
+                pts.append((px, py, pts[-1][2]))  # fly there at the current height, then descend
+                holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("waypoint")
+            if w.kind == "rtl" and pts:
+                pts.append((px, py, pz))
+                holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("rtl")
+            pz = float(_h(hf, px, py)) + mc.land_agl_m
+        pts.append((px, py, pz))
+        holds.append(w.hold_s)
+        speeds.append((cur_speed if w.kind not in ("land", "rtl") else min(cur_speed, 1.5)) * scale)
+        kinds.append(w.kind)
+        if w.kind in ("land", "rtl"):
+            break  # the flight ends on the ground's doorstep
+    return {"pts": pts, "holds": holds, "speeds": speeds, "kinds": kinds}
+
+
+def _check_in_dem(mc: MissionConfig, m, region, geo: dict, P, fid) -> None:
+    """Refuse a flight whose waypoints leave the loaded DEM (less the margin, m), naming both extents."""
+    x0, y0, x1, y1 = geo["bounds_m"]
+    lon, lat = geo["lon"], geo["lat"]
+    frame = region.frame
+    pad = mc.margin_m
+    out = (P[:, 0] < x0 + pad) | (P[:, 0] > x1 - pad) | (P[:, 1] < y0 + pad) | (P[:, 1] > y1 - pad)
+    if out.any():
+        lon_m, lat_m = frame.to_wgs84(P[:, 0], P[:, 1]) if mc.relocate else (lon, lat)
+        rb = region.bounds_wgs84()
+        raise MissionError(
+            f"{m.source}: flight {int(fid)} leaves the loaded DEM ({int(out.sum())} of {len(P)} waypoints outside, "
+            f"margin {pad:g} m): mission spans lon {np.nanmin(lon_m):.5f}..{np.nanmax(lon_m):.5f}, lat "
+            f"{np.nanmin(lat_m):.5f}..{np.nanmax(lat_m):.5f}; the DEM covers lon {rb[0]:.5f}..{rb[2]:.5f}, lat "
+            f"{rb[1]:.5f}..{rb[3]:.5f}. Load a DEM that covers it, or set mission.relocate=true to fly it over "
+            "this region's centre"
+        )
+
+
+def _flight_record(m, p: dict, P, wp: dict, fl: dict, agl_m: tuple, seed: int, fid, frame) -> dict:
+    """The flight's manifest record: its waypoints, randomisation, planned AGL (min, mean; m) and seed."""
+    min_agl_m, mean_agl_m = agl_m
+    holds, speeds, kinds = wp["holds"], wp["speeds"], wp["kinds"]
+    ox, oy = fl["offset_xy_m"]
+    lon_w, lat_w = frame.to_wgs84(P[:, 0], P[:, 1])
+    return {
+        "type": "mission",
+        "mission_file": m.source,
+        "duration": p["duration_s"],
+        "waypoints_world": [[float(v) for v in row] for row in P],  # unrounded: the reference rebuilds exactly
+        "waypoints_wgs84": [[float(a), float(b), round(float(z), 3)] for a, b, z in zip(lon_w, lat_w, P[:, 2])],
+        "waypoint_kinds": kinds,
+        "holds_s": [float(h) for h in holds],
+        "speeds_mps": [float(v) for v in speeds],
+        "peak_speed_mps": p["peak_speed_mps"],
+        "peak_accel_mps2": p["peak_accel_mps2"],
+        "offset_m": [ox, oy],
+        "rotation_deg": math.degrees(fl["rot_rad"]),
+        "speed_scale": fl["speed_scale"],
+        "altitude_offset_m": fl["altitude_offset_m"],
+        "planned_min_agl_m": min_agl_m,
+        "planned_mean_agl_m": mean_agl_m,
+        "reference": "piecewise polynomial (quintic position, cubic yaw) through the waypoints; see docs/flights.md",
+        "seed": {
+            "seed": int(seed),
+            "flight_id": int(fid),
+            "key": "jax.random.fold_in(PRNGKey(seed), flight_id)",
+        },
+    }

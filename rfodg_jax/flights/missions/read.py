@@ -1,6 +1,6 @@
 """Reading missions: QGroundControl ``.plan`` (JSON, fileType Plan), KML (LineString or gx:Track)
 and CSV (lat, lon, alt[, speed]) into one geodetic waypoint list. No terrain here: altitudes keep
-their reference (relative to home, AMSL, or above terrain) for :mod:`rfodg_jax.flights.missions.resolve`.
+their reference (relative to home, AMSL, or above terrain) for :mod:`rfodg_jax.flights.missions.plan`.
 """
 
 from __future__ import annotations

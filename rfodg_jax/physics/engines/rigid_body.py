@@ -13,8 +13,8 @@ to a few lines, written here with MuJoCo's own conventions so the two engines fl
   qvel ← qvel + dt·qacc, position ← position + dt·qvel, quaternion ← q ⊗ exp(dt·ω/2), normalised.
 
 One step of this and one of ``mjx.step`` agree to float32 rounding (tests/test_rigid_body.py);
-over a flight, rounding differences grow only as the closed loop lets them (the README's
-performance section gives the measured gap). What it gives up: MJX terrain contact (a crashed
+over a flight, rounding differences grow only as the closed loop lets them (docs/physics.md
+gives the measured gap). What it gives up: MJX terrain contact (a crashed
 body is frozen, as with the height-query check) and anything one would add to the MJCF.
 Pure functions of one flight's arrays; vmap for many.
 """
