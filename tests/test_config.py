@@ -70,6 +70,9 @@ def test_runtime_defaults_equal_the_schema_defaults():
     assert EvalConfig.from_cfg(schema.default("evaluate")) == EvalConfig()
     assert AppearanceConfig.from_cfg(schema.default("render").appearance) == AppearanceConfig()
     assert DropoutConfig.from_cfg(schema.default("sensors").imu.dropout, "sensors.imu") == DropoutConfig()
+    from rfodg_jax.flights.missions.plan import MissionConfig
+
+    assert MissionConfig.from_cfg(schema.default("mission", file="x.plan")) == MissionConfig(file="x.plan")
 
 
 def test_the_column_table_keeps_the_papers_columns_first_and_in_order():

@@ -46,7 +46,8 @@ def test_flyable_plans_fly_relocated_and_are_refused_in_place(region, name, n_wa
         MissionError, match=r"leaves the loaded DEM .* mission spans lon .* the DEM covers lon .*mission.relocate=true"
     ):
         plan_flights(MissionConfig(file=str(plan(name))), region, 0, [0])
-    trajs, info, dur, recs, block = plan_flights(MissionConfig(file=str(plan(name)), relocate=True), region, 0, [0, 1])
+    mc = MissionConfig(file=str(plan(name)), relocate=True, on_terrain_conflict="fly")
+    trajs, info, dur, recs, block = plan_flights(mc, region, 0, [0, 1])
     assert any(warning in w for w in block["warnings"])
     assert len(recs[0]["waypoints_world"]) >= n_waypoints and dur[0] > 10
     assert recs[0]["peak_speed_mps"] <= 12.0 + 1e-6 and recs[0]["peak_accel_mps2"] <= 4.0 * 1.03
@@ -88,7 +89,8 @@ def test_altitude_references_resolve_against_the_dem(tmp_path):
     assert refs == [RELATIVE, RELATIVE, AMSL, TERRAIN, RELATIVE, TERRAIN, RELATIVE, RELATIVE, RELATIVE]
     assert [w.kind for w in m.waypoints][-1] == "land" and m.waypoints[4].hold_s == 30.0
     assert any("MAV_CMD 195 (DO_SET_ROI_LOCATION)" in w for w in m.warnings)
-    trajs, info, dur, recs, block = plan_flights(MissionConfig(file=str(p), margin_m=0.0), region, 0, [0])
+    mc = MissionConfig(file=str(p), margin_m=0.0, on_terrain_conflict="fly")  # the altitudes are what is tested
+    trajs, info, dur, recs, block = plan_flights(mc, region, 0, [0])
     P = np.asarray(recs[0]["waypoints_world"])
     hf = region.heightfield()
     h = lambda x, y: float(height_at(hf, np.float32(x), np.float32(y)))
@@ -106,28 +108,44 @@ def test_altitude_references_resolve_against_the_dem(tmp_path):
     assert recs[0]["speeds_mps"][1] == 5.0 and recs[0]["speeds_mps"][2] == 10.0
 
 
-def test_reference_passes_through_waypoints_within_limits():
+def test_reference_flies_straight_legs_stops_at_holds_and_blends_corners_inside_the_acceptance_radius():
+    """PX4 multicopter semantics on the planned reference: straight legs, a stop (and the 10 s hold)
+    at a waypoint with a hold time, every other corner passed inside the acceptance radius, speed,
+    acceleration and jerk within their limits, at rest at both ends."""
+    from scipy.interpolate import PPoly
+
     P = np.array([[0, 0, 100], [200, 0, 110], [200, 150, 110], [0, 150, 100], [0, 0, 100.0]])
     holds = np.array([0, 0, 10.0, 0, 0])
     speeds = np.array([0, 8.0, 8.0, 8.0, 8.0])
-    p = mpath.build_path(P, holds, speeds, max_speed_mps=12.0, max_accel_mps2=3.0, stop_s=2.0)
-    t = np.linspace(0, p["duration_s"], 20001)
+    lim = mpath.PathLimits(acceptance_radius_m=10.0, max_accel_mps2=3.0, max_jerk_mps3=4.0)
+    p = mpath.build_path(P, np.arange(len(P)), holds, speeds, lim)
+    t = np.linspace(0, p["duration_s"], 40001)
     q = mpath.evaluate(p["breaks_s"], p["coef_m"], t)
-    for wp in P:
-        assert np.linalg.norm(q - wp, axis=1).min() < 0.05
-    v = np.linalg.norm(mpath.evaluate(p["breaks_s"], p["coef_m"], t, 1), axis=1)
-    a = np.linalg.norm(mpath.evaluate(p["breaks_s"], p["coef_m"], t, 2), axis=1)
-    assert v.max() <= 8.0 * 1.15 + 1e-6 and a.max() <= 3.0 * 1.03
+    assert p["stops"] == [0, 2, 4]
+    for k, wp in enumerate(P):
+        dh = np.linalg.norm(q[:, :2] - wp[:2], axis=1)
+        i = int(np.argmin(dh))
+        if k in p["stops"]:
+            assert dh[i] < 0.05 and abs(q[i, 2] - wp[2]) < 0.05  # on the waypoint
+        else:
+            assert dh[i] <= lim.acceptance_radius_m and abs(q[i, 2] - wp[2]) <= 1.0
+    # Outside the blends (farther than the acceptance radius from every waypoint) the path is the
+    # straight segment between the waypoints, altitude interpolated along it.
+    far = np.min([np.linalg.norm(q[:, :2] - wp[:2], axis=1) for wp in P], axis=0) > lim.acceptance_radius_m
+    seg = [np.linspace(P[i], P[i + 1], 4000) for i in range(len(P) - 1)]
+    legs = np.concatenate(seg)
+    d_leg = np.min(np.linalg.norm(q[far][:, None, :] - legs[None, ::8, :], axis=2), axis=1)
+    assert d_leg.max() < 0.3  # sampled legs: 0.4 m spacing
+    pp = PPoly(np.moveaxis(p["coef_m"], 0, 1), p["breaks_s"])
+    v, a, j = (np.linalg.norm(pp.derivative(k)(t), axis=1) for k in (1, 2, 3))
+    assert v.max() <= 8.0 * 1.01 and a.max() <= lim.max_accel_mps2 * np.sqrt(2) and j.max() <= lim.max_jerk_mps3 * 1.1
     assert v[0] < 1e-6 and v[-1] < 1e-6
-    at_hold = np.flatnonzero(np.linalg.norm(q - P[2], axis=1) < 1e-6)
+    at_hold = np.flatnonzero(np.linalg.norm(q - P[2], axis=1) < 1e-3)
     assert (at_hold.max() - at_hold.min()) * (t[1] - t[0]) >= 10.0 - 0.01  # the 10 s hold
     assert p["duration_s"] >= sum(np.linalg.norm(np.diff(P, axis=0), axis=1)) / 8.0 + 10.0
-    from scipy.interpolate import PPoly
-
     yaw = PPoly(np.moveaxis(p["yaw_coef"], 0, 1), p["yaw_breaks_s"])
-    rate = np.abs(yaw.derivative()(t))
-    assert rate.max() < 1.5  # rad/s: the nose turns smoothly, also at the hold's corner
-    assert abs(float(yaw(t[len(t) // 16]))) < 0.5  # flying east first: yaw ≈ 0 (the spline leans into the corner)
+    assert np.abs(yaw.derivative()(t)).max() < 1.5  # rad/s: the nose turns smoothly, also at the hold's corner
+    assert abs(float(yaw(t[len(t) // 16]))) < 0.3  # flying east first: yaw ≈ 0
 
 
 def test_kml_and_csv_waypoint_lists(tmp_path):
@@ -215,7 +233,7 @@ def test_bad_mission_config_is_a_clear_error_with_no_output(tmp_path, override, 
 def test_several_missions_in_one_batch(region):
     a, b = plan("mavsdk_qgroundcontrol_sample.plan"), plan("px4_vtol_mission.plan")
     trajs, info, dur, recs, block = plan_flights(
-        MissionConfig(file=(str(a), str(b)), relocate=True), region, 0, [0, 1, 2, 3]
+        MissionConfig(file=(str(a), str(b)), relocate=True, on_terrain_conflict="fly"), region, 0, [0, 1, 2, 3]
     )
     assert [r["mission_file"] for r in recs] == [str(a), str(b), str(a), str(b)]
     assert trajs.breaks_s.shape[0] == 4 and block["file"] == [str(a), str(b)]

@@ -97,8 +97,19 @@ class MissionConf:
     land_agl_m: float = 3.0  # a land or return-to-launch ends this far above the ground
     stop_s: float = 2.0  # least stop at a hold waypoint (time for the yaw to turn)
     margin_m: float = 20.0  # waypoints must lie this far inside the DEM
-    max_speed_mps: float = 12.0  # feasibility limits the reference is slowed to
-    max_accel_mps2: float = 4.0
+    # the path model, px4_straight_legs (docs/flights.md); PX4 multicopter defaults, its names in brackets:
+    acceptance_radius_m: float = 10.0  # a passed waypoint's corner blend stays inside this [NAV_ACC_RAD]
+    max_speed_mps: float = 12.0  # [MPC_XY_VEL_MAX]
+    max_accel_mps2: float = 3.0  # along the path, and across it in turns [MPC_ACC_HOR]
+    max_jerk_mps3: float = 4.0  # [MPC_JERK_AUTO]
+    max_climb_mps: float = 3.0  # [MPC_Z_V_AUTO_UP]
+    max_descent_mps: float = 1.5  # [MPC_Z_V_AUTO_DN]
+    terrain_smoothing_m: float = 40.0  # terrain-following legs: the terrain profile is smoothed over this length
+    # before anything is written, every planned path is checked against the DEM:
+    terrain_clearance_m: float = 10.0  # least height above the terrain along the path
+    on_terrain_conflict: str = "refuse"  # refuse (one line naming the flight, leg and place) | redraw | fly
+    max_attempts: int = 64  # redraw: draws of the flight's random variation before giving up
+    max_duration_s: float = 14400.0  # a longer flight (or hold) is refused: every row is simulated
 
 
 # ---------------------------------------------------------------------------------------------- physics

@@ -2,13 +2,14 @@
 deviation from it (paper 4.3.1).
 
 A parametric flight's reference is the paper's equation with the recorded (c, n, v1, v2, r, ω); a
-mission's is the same piecewise polynomial the job flew, rebuilt from the recorded world-frame
-waypoints, holds and speeds with the job's mission limits. Nothing is read from the engine's
+mission's is the same piecewise polynomial the job flew (the px4_straight_legs path model), rebuilt
+from the recorded route, holds and speeds with the path model's recorded parameters. Nothing is read from the engine's
 internal state, so the comparison checks what the dataset claims.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -47,17 +48,12 @@ def reference_positions(manifest: dict, flight: dict, t_s: np.ndarray) -> np.nda
         # the job evaluates the reference at float32 row times, as here
         return np.asarray(_positions()(traj, jnp.asarray(t_s, jnp.float32)), np.float64)
     if kind == "mission":
-        mc = (manifest.get("config") or {}).get("mission") or {}
         try:
+            lim = mpath.PathLimits(**_limits_of(manifest, flight))
             p = mpath.build_path(
-                flight["waypoints_world"],
-                flight["holds_s"],
-                flight["speeds_mps"],
-                float(mc.get("max_speed_mps", 12.0)),
-                float(mc.get("max_accel_mps2", 4.0)),
-                float(mc.get("stop_s", 2.0)),
+                flight["route_world"], flight["route_waypoint"], flight["holds_s"], flight["speeds_mps"], lim
             )
-        except (KeyError, ValueError) as e:
+        except (KeyError, TypeError, ValueError) as e:
             raise PlanError(
                 f"flight {flight.get('flight_id')}: its mission record cannot rebuild the reference ({e})"
             ) from None
@@ -65,6 +61,16 @@ def reference_positions(manifest: dict, flight: dict, t_s: np.ndarray) -> np.nda
         wp = jax.tree_util.tree_map(lambda v: jnp.asarray(v[0]), stack_paths([p]))
         return np.asarray(_positions()(wp, jnp.asarray(t_s, jnp.float32)), np.float64)
     raise PlanError(f"flight {flight.get('flight_id')}: unknown trajectory type {kind!r}")
+
+
+def _limits_of(manifest: dict, flight: dict) -> dict:
+    """The path model's parameters the flight was planned with (the manifest's mission block)."""
+    block = manifest.get("mission") or {}
+    blocks = block.get("files", [block])
+    src = flight.get("mission_file")
+    model = next((b["path_model"] for b in blocks if b.get("file") == src), blocks[0]["path_model"])
+    fields = {f.name for f in dataclasses.fields(mpath.PathLimits)}
+    return {k: v for k, v in model.items() if k in fields}
 
 
 def cross_track_m(track_m: np.ndarray, path_m: np.ndarray) -> np.ndarray:

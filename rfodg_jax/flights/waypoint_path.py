@@ -48,10 +48,16 @@ def yaw(path: WaypointPath, t_s):
     return _horner(path.yaw_coef[i], dt)
 
 
+def _bucket(n: int) -> int:
+    return max(64, 1 << (int(n) - 1).bit_length())
+
+
 def stack_paths(paths: list) -> WaypointPath:
     """Host paths (dicts of NumPy from missions.path) → one batched WaypointPath (NumPy), padded."""
-    K = max(len(p["breaks_s"]) - 1 for p in paths)
-    M = max(len(p["yaw_breaks_s"]) - 1 for p in paths)
+    # Piece counts rounded up to a power of two: jobs (and tests) whose missions differ a little in
+    # length share one compiled rollout instead of compiling one per piece count.
+    K = _bucket(max(len(p["breaks_s"]) - 1 for p in paths))
+    M = _bucket(max(len(p["yaw_breaks_s"]) - 1 for p in paths))
 
     def pad(breaks, coef, n):
         extra = n - (len(breaks) - 1)

@@ -74,6 +74,8 @@ def _flight_rows(spool: BatchSpool, i: int, n: int, flight_id: int, s, rows_with
         "crash_position": [float(p[np.argmax(crashed)]) for p in pos] if crashed.any() else None,
         "tracking_rms_m": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else None,
         "tracking_max_m": float(err[ok].max()) if ok.any() else None,
+        # the flown height above the terrain under the vehicle, before any crash, m
+        "flown_min_agl_m": float((c["tz"][ok] - c["terrain_elevation"][ok]).min()) if ok.any() else None,
         "frames": len(rows_with_frames),
         "shard": shard,
     }

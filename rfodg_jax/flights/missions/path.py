@@ -1,111 +1,316 @@
-"""Waypoints → a smooth, dynamically feasible reference (host side, SciPy).
+"""Mission paths as PX4 flies a multicopter mission (host side, NumPy/SciPy): the path model
+``px4_straight_legs``.
 
-The waypoint list is split into legs at every stop (the start, holds, the end): each leg is a
-quintic interpolating spline in time through its waypoints, at rest (zero velocity and
-acceleration) at both ends, so position, velocity, acceleration and jerk are continuous and the
-flatness-based controller gets smooth feed-forward. Time is first allotted from each segment's
-length and commanded speed (extra for accelerating out of and braking into a stop), then each leg is
-slowed uniformly until its peak speed and acceleration are within the limits. Holds are constant
-pieces. Yaw follows the direction of travel (nose forward, as PX4 flies missions), turns toward the
-next leg during a stop, and is smoothed so its rate stays bounded.
+* **Route.** The flight follows the straight segment between consecutive waypoints, its altitude
+  interpolated linearly along it (the route can carry extra vertices inside a leg: the
+  terrain-following profile of a terrain-relative leg, :func:`terrain_route`).
+* **Stops.** The start, the end, every waypoint with a hold time (MAV_CMD_NAV_WAYPOINT param 1,
+  loiters) and turns sharper than ``STOP_TURN_DEG`` are stops: the vehicle arrives at rest, holds
+  (at least ``stop_s``, the time the nose needs to turn) and leaves from rest.
+* **Corner blends.** Any other waypoint is passed with a blend that replaces the corner's last and
+  first ``d`` metres (d ≤ the acceptance radius, NAV_ACC_RAD's idea, and ≤ 45 % of each leg) by a
+  quintic Hermite curve tangent to both legs, with zero curvature where it meets them: the curve
+  stays within ``d`` of the waypoint, and the path's curvature is continuous.
+* **Speed.** Along the path the speed is the leg's cruise speed (the plan's, or a DO_CHANGE_SPEED),
+  capped by ``max_speed_mps``, by √(a_max / κ) in the blends (lateral acceleration ≤ a_max), by
+  the climb and descent rate limits on sloping parts, and brought to rest at stops with
+  acceleration ≤ a_max. That accel-limited profile, as arc length s(t), is then filtered with a
+  moving average of width T = a_max / j_max: the acceleration becomes continuous and piecewise
+  linear with jerk ≤ j_max (a box filter turns a step in acceleration into a ramp of slope a/T),
+  the geometry is unchanged (only the timing is filtered), and every stop keeps the vehicle at rest
+  on its waypoint for its whole hold (each wait is lengthened by T, which the filter rounds off).
+* **Representation.** Positions on that timing are sampled every ``KNOT_DT_S`` and interpolated by
+  a quintic spline at rest at both ends — a piecewise polynomial for
+  :class:`rfodg_jax.flights.waypoint_path.WaypointPath`, with continuous acceleration and bounded
+  jerk for the controller's flatness feed-forward. Yaw follows the direction of travel.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import math
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PPoly, make_interp_spline
+from scipy.ndimage import minimum_filter1d, uniform_filter1d
 
+MODEL = "px4_straight_legs"
 YAW_DT_S = 0.1
+DS_M = 0.25  # dense sampling of the route, m
+KNOT_DT_S = 0.1  # spline knots in time, s
+GRID_DT_S = 0.01  # time grid of the speed profile and its filter, s
+STOP_TURN_DEG = 135.0  # a turn sharper than this is flown as a stop
+TERRAIN_STEP_M = 5.0  # spacing of a terrain-following profile's route vertices, m
 
 
-def _leg(points, speeds, max_speed, max_accel):
-    """PPoly of one rest-to-rest leg through ``points`` (n, 3); speeds (n-1,) per segment."""
-    d = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    d = np.maximum(d, 1e-3)
-    seg_t = d / speeds
-    seg_t[0] *= 1.5
-    seg_t[-1] *= 1.5 if len(seg_t) > 1 else 1.25  # rest to rest in one piece: min-jerk peaks at 1.875 d/T
-    bc = ([(1, 0.0), (2, 0.0)], [(1, 0.0), (2, 0.0)])
-    v_lim = min(max_speed, 1.15 * float(np.max(speeds)))
-    for _ in range(12):
-        t = np.r_[0.0, np.cumsum(seg_t)]
-        axes = [PPoly.from_spline(make_interp_spline(t, points[:, j], k=5, bc_type=bc)) for j in range(3)]
-        pp = PPoly(np.stack([a.c for a in axes], -1), axes[0].x)  # same knots on every axis
-        ts = np.linspace(0, t[-1], max(200, int(t[-1] * 20)))
-        vmax = np.linalg.norm(pp.derivative(1)(ts), axis=1).max()
-        amax = np.linalg.norm(pp.derivative(2)(ts), axis=1).max()
-        f = max(vmax / v_lim, np.sqrt(amax / max_accel))
-        if f <= 1.01:
-            break
-        seg_t = seg_t * max(f, 1.02)
-    return pp, t[-1], float(vmax), float(amax)
+@dataclasses.dataclass(frozen=True)
+class PathLimits:
+    """The path model's parameters (PX4 names in brackets; defaults are PX4's multicopter ones)."""
+
+    acceptance_radius_m: float = 10.0  # corner blends stay inside it [NAV_ACC_RAD]
+    max_speed_mps: float = 12.0  # [MPC_XY_VEL_MAX]
+    max_accel_mps2: float = 3.0  # along the path and across it in turns [MPC_ACC_HOR]
+    max_jerk_mps3: float = 4.0  # [MPC_JERK_AUTO]
+    max_climb_mps: float = 3.0  # [MPC_Z_V_AUTO_UP]
+    max_descent_mps: float = 1.5  # [MPC_Z_V_AUTO_DN]
+    stop_s: float = 2.0  # least stop at a hold waypoint (time for the nose to turn)
+    terrain_smoothing_m: float = 40.0  # terrain-following: the terrain profile is smoothed over this length
+
+    @property
+    def filter_s(self) -> float:
+        """Width of the moving average that limits the jerk, s: a jump from full acceleration to full
+        braking (2 a_max) becomes a ramp of slope ≤ j_max."""
+        return 2.0 * self.max_accel_mps2 / self.max_jerk_mps3
+
+    def manifest(self) -> dict:
+        return {"model": MODEL, **dataclasses.asdict(self), "jerk_filter_s": self.filter_s}
 
 
-def build_path(points_w, holds_s, speeds_mps, max_speed_mps=12.0, max_accel_mps2=4.0, stop_s=2.0) -> dict:
-    """points_w (n, 3) world m; holds_s (n,) at each point; speeds_mps (n,) toward each point (first unused).
+def terrain_route(p0, p1, agl0_m: float, agl1_m: float, height_fn, speed_mps: float, lim: PathLimits):
+    """The route of a terrain-relative leg from p0 to p1 (world m): vertices every TERRAIN_STEP_M
+    whose height follows the terrain at a commanded height above it that goes linearly from agl0_m
+    to agl1_m, the terrain profile smoothed (never below: a moving maximum, then a moving average)
+    and its slope limited so that climbing at ``speed_mps`` stays within max_climb_mps (starting
+    early) and descending within max_descent_mps. Returns (vertices (k, 3) ending at p1 with the
+    height reached there, commanded AGL (k,) at them)."""
+    p0, p1 = np.asarray(p0, np.float64), np.asarray(p1, np.float64)
+    length = float(np.hypot(*(p1[:2] - p0[:2])))
+    n = max(2, int(math.ceil(length / TERRAIN_STEP_M)) + 1)
+    u = np.linspace(0.0, 1.0, n)
+    xy = p0[:2] + u[:, None] * (p1[:2] - p0[:2])
+    du = length / (n - 1)
+    ground = np.asarray(height_fn(xy[:, 0], xy[:, 1]), np.float64)
+    agl = agl0_m + u * (agl1_m - agl0_m)
+    w = max(1, int(round(lim.terrain_smoothing_m / max(du, 1e-9))))
+    target = uniform_filter1d(_moving_max(ground, w), w, mode="nearest") + agl
+    up, down = lim.max_climb_mps / speed_mps * du, lim.max_descent_mps / speed_mps * du
+    z = target.copy()
+    for i in range(n - 2, -1, -1):  # climb early enough to be at the target when the terrain rises
+        z[i] = max(z[i], z[i + 1] - up)
+    z[0] = p0[2]
+    for i in range(1, n):  # from where the leg starts, within both rate limits
+        z[i] = min(max(z[i], z[i - 1] - down), z[i - 1] + up)
+    return np.c_[xy, z][1:], agl[1:]
 
-    Returns a dict of NumPy arrays for :func:`rfodg_jax.flights.waypoint_path.stack_paths` plus the path's
-    peak speed / acceleration."""
-    P = np.asarray(points_w, np.float64)
-    holds = np.asarray(holds_s, np.float64)
-    spd = np.asarray(speeds_mps, np.float64)
-    n = len(P)
-    # Consecutive duplicates (e.g. a loiter at the previous waypoint) merge, adding their holds.
-    keep = [0]
-    for i in range(1, n):
-        if np.linalg.norm(P[i] - P[keep[-1]]) < 0.05:
-            holds[keep[-1]] += holds[i]
-        else:
-            keep.append(i)
-    P, holds, spd = P[keep], holds[keep], spd[keep]
-    if len(P) < 2:
-        raise ValueError("the mission's waypoints all lie at one point")
-    stops = [0] + [i for i in range(1, len(P) - 1) if holds[i] > 0] + [len(P) - 1]
-    breaks, coefs = [0.0], []
-    t0, vmax, amax = 0.0, 0.0, 0.0
 
-    def add(pp, dur):
-        nonlocal t0
-        for i in range(len(pp.x) - 1):
-            if pp.x[i + 1] <= pp.x[i]:
-                continue  # PPoly.from_spline keeps the B-spline's repeated end knots as empty pieces
-            coefs.append(pp.c[:, i, :].copy())
-            breaks.append(t0 + pp.x[i + 1])
-        t0 += dur
+def _moving_max(x, w: int):
+    from scipy.ndimage import maximum_filter1d
 
-    def hold(p, dur):
-        nonlocal t0
-        c = np.zeros((6, 3))
-        c[-1] = p
-        coefs.append(c)
-        t0 += dur
-        breaks.append(t0)
+    return maximum_filter1d(x, size=w, mode="nearest")
 
-    if holds[0] > 0:
-        hold(P[0], holds[0])
-    for a, b in itertools.pairwise(stops):
-        pp, dur, v, acc = _leg(P[a : b + 1], spd[a + 1 : b + 1], max_speed_mps, max_accel_mps2)
-        vmax, amax = max(vmax, v), max(amax, acc)
-        add(pp, dur)
-        if b != stops[-1]:
-            hold(P[b], max(holds[b], stop_s))  # at least stop_s: time to turn toward the next leg
-    if holds[-1] > 0:
-        hold(P[-1], holds[-1])
-    breaks = np.asarray(breaks)
-    coef = np.stack(coefs)
+
+def build_path(route_w, wp_of_vertex, holds_s, speeds_mps, lim: PathLimits) -> dict:
+    """The reference of one mission flight.
+
+    route_w (m, 3) world m: the route's vertices, the waypoints among them (``wp_of_vertex`` (m,):
+    the waypoint's number, −1 for a terrain-profile vertex; vertex 0 is waypoint 0, the last the
+    last waypoint); holds_s, speeds_mps (n,) per waypoint (speed: toward it). Returns a dict of
+    NumPy arrays for :func:`rfodg_jax.flights.waypoint_path.stack_paths` and what the manifest
+    records (peak speed, acceleration and jerk, the time each waypoint is passed, the blends)."""
+    route = np.asarray(route_w, np.float64)
+    wpv = np.asarray(wp_of_vertex, np.int64)
+    holds, speeds = np.asarray(holds_s, np.float64), np.asarray(speeds_mps, np.float64)
+    dense = _densify(route, wpv, speeds, lim)
+    stops = _stops(dense, holds)
+    blends = _blend_corners(dense, stops, lim)
+    v_lim = _speed_limits(dense, stops, lim)
+    t_grid, s_grid = _timing(dense, v_lim, stops, holds, lim)
+    breaks, coef = _spline(dense, t_grid, s_grid)
     path = {
         "breaks_s": breaks,
         "coef_m": coef,
         "duration_s": float(breaks[-1]),
-        "peak_speed_mps": vmax,
-        "peak_accel_mps2": amax,
-        "points_w": P,
+        "points_w": route[wpv >= 0],
         "holds_s": holds,
+        "waypoint_times_s": _pass_times(dense, s_grid, t_grid),
+        "stops": [int(k) for k in sorted(stops)],
+        "blend_m": blends,
     }
+    path.update(_peaks(breaks, coef))
     path.update(_yaw(breaks, coef))
     return path
+
+
+def _densify(route, wpv, speeds, lim: PathLimits) -> dict:
+    """The route sampled every ≤ DS_M along its segments: points, cruise speed toward the next
+    waypoint, and the sample index of each waypoint."""
+    pts, spd, wp_sample = [route[:1]], [np.zeros(1)], {0: 0}
+    wp_after = np.empty(len(route), np.int64)  # the first waypoint at or after each vertex
+    nxt = wpv[-1]
+    for i in range(len(route) - 1, -1, -1):
+        nxt = wpv[i] if wpv[i] >= 0 else nxt
+        wp_after[i] = nxt
+    count = 1
+    ends = np.flatnonzero(wpv >= 0)
+    for i0, i1 in itertools.pairwise(ends):  # leg by leg, waypoint to waypoint
+        a, b = route[i0], route[i1]
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / DS_M)))
+        u = np.arange(1, n + 1) / n
+        seg = a + u[:, None] * (b - a)
+        if i1 - i0 > 1:  # a terrain-following leg: straight over the ground, its height a smooth curve
+            uh = np.r_[0.0, np.cumsum(np.hypot(*np.diff(route[i0 : i1 + 1, :2], axis=0).T))]
+            n = max(1, int(math.ceil(uh[-1] / DS_M)))
+            u = np.arange(1, n + 1) / n
+            seg = a + u[:, None] * (b - a)
+            seg[:, 2] = CubicSpline(uh / uh[-1], route[i0 : i1 + 1, 2], bc_type="natural")(u)
+        pts.append(seg)
+        spd.append(np.full(n, min(float(speeds[wp_after[i1]]), lim.max_speed_mps)))
+        count += n
+        wp_sample[int(wpv[i1])] = count - 1
+    X = np.concatenate(pts)
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))]
+    n_wp = int(wpv.max()) + 1
+    cruise = np.concatenate(spd)
+    cruise[0] = cruise[1]  # the first sample's speed is the first segment's
+    return {"X": X, "s": s, "cruise": cruise, "wp_sample": np.array([wp_sample[k] for k in range(n_wp)])}
+
+
+def _turn_deg(X, j: int, reach: int = 8) -> float:
+    a = X[j] - X[max(j - reach, 0)]
+    b = X[min(j + reach, len(X) - 1)] - X[j]
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na < 1e-9 or nb < 1e-9:
+        return 180.0
+    return math.degrees(math.acos(float(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0))))
+
+
+def _stops(dense: dict, holds) -> set:
+    """Waypoints flown as stops: the first, the last, those with a hold, sharp turns."""
+    ws = dense["wp_sample"]
+    stops = {0, len(ws) - 1}
+    for k in range(1, len(ws) - 1):
+        if holds[k] > 0 or _turn_deg(dense["X"], int(ws[k])) > STOP_TURN_DEG:
+            stops.add(k)
+    return stops
+
+
+def _blend_corners(dense: dict, stops: set, lim: PathLimits) -> list:
+    """Replace each pass-through waypoint's corner by a quintic Hermite blend (in place); returns
+    the blend half-length d per waypoint (0 at stops), m."""
+    X, s, ws = dense["X"], dense["s"], dense["wp_sample"]
+    out = [0.0] * len(ws)
+    for k in range(1, len(ws) - 1):
+        if k in stops:
+            continue
+        jw = int(ws[k])
+        d = min(lim.acceptance_radius_m, 0.45 * (s[jw] - s[ws[k - 1]]), 0.45 * (s[ws[k + 1]] - s[jw]))
+        ja, jb = int(np.searchsorted(s, s[jw] - d)), int(np.searchsorted(s, s[jw] + d))
+        if d < 2 * DS_M or jb - ja < 3:
+            continue
+        ta, tb = _tangent(X, ja, -1), _tangent(X, jb, +1)
+        L = s[jb] - s[ja]
+        tau = ((s[ja : jb + 1] - s[ja]) / L)[:, None]
+        h0 = 1 - 10 * tau**3 + 15 * tau**4 - 6 * tau**5
+        h1 = tau - 6 * tau**3 + 8 * tau**4 - 3 * tau**5
+        h3 = -4 * tau**3 + 7 * tau**4 - 3 * tau**5
+        X[ja : jb + 1] = h0 * X[ja] + h1 * L * ta + (1 - h0) * X[jb] + h3 * L * tb
+        out[k] = float(d)
+    dense["s"] = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))]
+    return out
+
+
+def _tangent(X, j: int, side: int, reach: int = 4):
+    """Unit direction of the route at sample j, from the samples on one side (−1 before, +1 after)."""
+    i = int(np.clip(j + side * reach, 0, len(X) - 1))
+    d = (X[j] - X[i]) if side < 0 else (X[i] - X[j])
+    n = np.linalg.norm(d)
+    return d / n if n > 0 else d
+
+
+def _speed_limits(dense: dict, stops: set, lim: PathLimits) -> np.ndarray:
+    """The highest speed allowed at each sample: cruise, lateral acceleration in curves, climb and
+    descent rates, rest at stops — eroded over the jerk filter's reach so the filtered profile
+    keeps within them."""
+    X, s = dense["X"], dense["s"]
+    ds = np.maximum(np.gradient(s), 1e-9)
+    Xs = uniform_filter1d(X, 9, axis=0, mode="nearest")  # curvature of the curve, not of the sampling
+    d1 = np.gradient(Xs, axis=0) / ds[:, None]
+    d2 = np.gradient(d1, axis=0) / ds[:, None]
+    kappa = np.linalg.norm(np.cross(d1, d2), axis=1) / np.maximum(np.linalg.norm(d1, axis=1), 1e-9) ** 3
+    v = np.minimum(dense["cruise"], np.sqrt(lim.max_accel_mps2 / np.maximum(kappa, 1e-9)))
+    dz = np.gradient(X[:, 2]) / ds
+    rate = np.where(dz > 0, lim.max_climb_mps, lim.max_descent_mps)
+    v = np.minimum(v, rate / np.maximum(np.abs(dz), 1e-9))
+    reach = max(1, int(math.ceil(lim.max_speed_mps * lim.filter_s / DS_M)))
+    v = minimum_filter1d(v, size=2 * reach + 1, mode="nearest")
+    v[0] = v[-1] = 0.0  # rest at the stops (the acceleration passes brake into them)
+    for k in stops:
+        v[dense["wp_sample"][k]] = 0.0
+    return np.maximum(v, 0.0)
+
+
+def _timing(dense: dict, v_lim, stops: set, holds, lim: PathLimits):
+    """The jerk-limited arc length s(t) on a uniform time grid: the acceleration-limited speed
+    profile under v_lim (constant acceleration between samples, so the speed is continuous), the
+    holds, then the moving average of width T."""
+    s = dense["s"]
+    a = lim.max_accel_mps2
+    v = v_lim.copy()
+    for i in range(1, len(s)):  # accelerate at most a (forward), brake at most a (backward)
+        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * a * (s[i] - s[i - 1])))
+    for i in range(len(s) - 2, -1, -1):
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * a * (s[i + 1] - s[i])))
+    ds = np.diff(s)
+    dt = 2 * ds / np.maximum(v[1:] + v[:-1], 1e-9)
+    acc = np.where(dt > 0, (v[1:] - v[:-1]) / np.maximum(dt, 1e-12), 0.0)
+    T = lim.filter_s
+    wait = np.zeros(len(s))  # the hold that follows each sample, s
+    last = len(dense["wp_sample"]) - 1
+    for k in stops:
+        # the moving average rounds T/2 off each side of a wait: a stop keeps its full hold at rest
+        wait[int(dense["wp_sample"][k])] = (holds[k] if k in (0, last) else max(holds[k], lim.stop_s)) + T
+    # segments: a hold at each sample, then the constant-acceleration move to the next sample
+    seg_dt = np.ravel(np.c_[wait[:-1], dt])
+    seg_dt = np.r_[seg_dt, wait[-1]]
+    seg_s0 = np.r_[np.ravel(np.c_[s[:-1], s[:-1]]), s[-1]]
+    seg_v0 = np.r_[np.ravel(np.c_[np.zeros(len(s) - 1), v[:-1]]), 0.0]
+    seg_a = np.r_[np.ravel(np.c_[np.zeros(len(s) - 1), acc]), 0.0]
+    seg_t0 = np.r_[0.0, np.cumsum(seg_dt)[:-1]]
+    grid = np.arange(0.0, seg_t0[-1] + seg_dt[-1] + GRID_DT_S / 2, GRID_DT_S)
+    i = np.clip(np.searchsorted(seg_t0, grid, side="right") - 1, 0, len(seg_t0) - 1)
+    tau = np.minimum(grid - seg_t0[i], seg_dt[i])
+    raw = np.minimum(seg_s0[i] + seg_v0[i] * tau + 0.5 * seg_a[i] * tau**2, s[-1])
+    n_T = max(1, int(round(T / GRID_DT_S)))
+    smooth = uniform_filter1d(raw, n_T, mode="nearest")
+    smooth[0], smooth[-1] = 0.0, s[-1]
+    return grid, np.maximum.accumulate(smooth)
+
+
+def _spline(dense: dict, t_grid, s_grid):
+    """Positions along the route at the filtered timing, every KNOT_DT_S → a quintic spline at rest
+    at both ends, as PPoly pieces (breaks_s (K+1,), coef_m (K, 6, 3))."""
+    T = t_grid[-1]
+    n = max(6, int(math.ceil(T / KNOT_DT_S)) + 1)
+    tk = np.linspace(0.0, T, n)
+    sk = np.interp(tk, t_grid, s_grid)
+    X, s = dense["X"], dense["s"]
+    pk = np.stack([np.interp(sk, s, X[:, j]) for j in range(3)], -1)
+    bc = ([(1, 0.0), (2, 0.0)], [(1, 0.0), (2, 0.0)])
+    axes = [PPoly.from_spline(make_interp_spline(tk, pk[:, j], k=5, bc_type=bc)) for j in range(3)]
+    x = axes[0].x
+    keep = np.diff(x) > 0  # PPoly.from_spline keeps the B-spline's repeated end knots as empty pieces
+    breaks = np.r_[x[:-1][keep], x[1:][keep][-1]]
+    coef = np.stack([a.c[:, keep] for a in axes], -1)  # (6, K, 3), highest power first
+    coef = np.moveaxis(coef, 0, 1)  # (K, 6, 3)
+    return breaks - breaks[0], coef
+
+
+def _pass_times(dense: dict, s_grid, t_grid) -> list:
+    """When each waypoint is reached (its arc length first attained), s."""
+    out = []
+    for j in dense["wp_sample"]:
+        i = int(np.searchsorted(s_grid, dense["s"][j] - 1e-6))
+        out.append(float(t_grid[min(i, len(t_grid) - 1)]))
+    return out
+
+
+def _peaks(breaks, coef) -> dict:
+    """Peak speed, acceleration and jerk of the pieces (sampled), m/s, m/s², m/s³."""
+    pp = PPoly(np.moveaxis(coef, 0, 1), breaks)
+    t = np.linspace(0.0, breaks[-1], max(200, int(breaks[-1] * 50)))
+    v, a, j = (np.linalg.norm(pp.derivative(k)(t), axis=1).max() for k in (1, 2, 3))
+    return {"peak_speed_mps": float(v), "peak_accel_mps2": float(a), "peak_jerk_mps3": float(j)}
 
 
 def evaluate(breaks, coef, t, der: int = 0):

@@ -24,7 +24,7 @@ from rfodg_jax.core.config import read_number, read_range
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.flights.missions import path as mpath
-from rfodg_jax.flights.missions.read import AMSL, RELATIVE, MissionError, read_mission
+from rfodg_jax.flights.missions.read import AMSL, RELATIVE, TERRAIN, MissionError, read_mission
 from rfodg_jax.flights.placement import flight_key
 from rfodg_jax.flights.waypoint_path import stack_paths
 
@@ -44,11 +44,34 @@ class MissionConfig:
     stop_s: float = 2.0
     margin_m: float = 20.0
     max_speed_mps: float = 12.0
-    max_accel_mps2: float = 4.0
+    max_accel_mps2: float = 3.0
+    max_jerk_mps3: float = 4.0
+    acceptance_radius_m: float = 10.0
+    max_climb_mps: float = 3.0
+    max_descent_mps: float = 1.5
+    terrain_smoothing_m: float = 40.0
+    terrain_clearance_m: float = 10.0
+    on_terrain_conflict: str = "refuse"  # refuse | redraw | fly
+    max_attempts: int = 64
+    max_duration_s: float = 14400.0
 
     @property
     def files(self) -> tuple:
         return (self.file,) if isinstance(self.file, str) else tuple(self.file)
+
+    @property
+    def limits(self) -> mpath.PathLimits:
+        """The path model's parameters."""
+        return mpath.PathLimits(
+            acceptance_radius_m=self.acceptance_radius_m,
+            max_speed_mps=self.max_speed_mps,
+            max_accel_mps2=self.max_accel_mps2,
+            max_jerk_mps3=self.max_jerk_mps3,
+            max_climb_mps=self.max_climb_mps,
+            max_descent_mps=self.max_descent_mps,
+            stop_s=self.stop_s,
+            terrain_smoothing_m=self.terrain_smoothing_m,
+        )
 
     @classmethod
     def from_cfg(cls, c) -> MissionConfig:
@@ -87,7 +110,31 @@ class MissionConfig:
             margin_m=pos("margin_m", True),
             max_speed_mps=pos("max_speed_mps"),
             max_accel_mps2=pos("max_accel_mps2"),
+            max_jerk_mps3=pos("max_jerk_mps3"),
+            acceptance_radius_m=pos("acceptance_radius_m"),
+            max_climb_mps=pos("max_climb_mps"),
+            max_descent_mps=pos("max_descent_mps"),
+            terrain_smoothing_m=pos("terrain_smoothing_m"),
+            terrain_clearance_m=pos("terrain_clearance_m", True),
+            on_terrain_conflict=_conflict_mode(c.get("on_terrain_conflict", cls.on_terrain_conflict)),
+            max_attempts=_positive_int(c.get("max_attempts", cls.max_attempts), "mission.max_attempts"),
+            max_duration_s=pos("max_duration_s"),
         )
+
+
+CONFLICT_MODES = ("refuse", "redraw", "fly")
+
+
+def _conflict_mode(v) -> str:
+    if v not in CONFLICT_MODES:
+        raise ConfigError(f"mission.on_terrain_conflict must be one of {', '.join(CONFLICT_MODES)}, got {v!r}")
+    return str(v)
+
+
+def _positive_int(v, name: str) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+    return v
 
 
 def _h(hf, x, y):
@@ -125,45 +172,144 @@ def plan_flights(mc: MissionConfig, region, seed: int, flight_ids):
 
 def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
     m = read_mission(mc.file, mc.loiter_unlimited_s)
+    _check_holds(mc, m)
     hf = region.heightfield()
-    frame = region.frame
-    wps = m.waypoints
-    geo = _mission_geometry(mc, m, hf, frame)
-    hx, hy = geo["home_xy_m"]
-
+    geo = _mission_geometry(mc, m, hf, region.frame)
     speed0 = mc.speed_mps or m.speed_mps or 5.0
-    paths, recs, mean_agl, min_agl = [], [], [], []
+    paths, recs, mean_agl, min_agl, warnings = [], [], [], [], list(m.warnings)
     for fid in np.asarray(flight_ids, np.int64):
-        var = _flight_variation(mc, seed, fid)
-        hx_f, hy_f = hx + var["offset_xy_m"][0], hy + var["offset_xy_m"][1]
-        home_ground = float(_h(hf, hx_f, hy_f))
-        plan_home_amsl = m.home_amsl_m if m.home_amsl_m is not None else home_ground
-        amsl_shift = home_ground - plan_home_amsl if mc.relocate else 0.0
-        fl = {**var, "home_xy_m": (hx_f, hy_f), "home_ground_m": home_ground, "amsl_shift_m": amsl_shift}
-        wp = _flight_waypoints(mc, wps, geo, fl, hf, speed0)
-        P = np.asarray(wp["pts"])
-        _check_in_dem(mc, m, region, geo, P, fid)
-        try:
-            p = mpath.build_path(P, wp["holds"], wp["speeds"], mc.max_speed_mps, mc.max_accel_mps2, mc.stop_s)
-        except ValueError as err:
-            raise MissionError(f"{m.source}: {err}") from None
-        ts = np.linspace(0, p["duration_s"], max(100, int(p["duration_s"] * 2)))
-        q = mpath.evaluate(p["breaks_s"], p["coef_m"], ts)
-        agl = q[:, 2] - _h(hf, q[:, 0], q[:, 1])
-        mean_agl.append(float(agl.mean()))
-        min_agl.append(float(agl.min()))
+        p, wp, fl, plan, conflict = _plan_flight(mc, m, region, geo, hf, seed, fid, speed0)
+        if conflict is not None:
+            if mc.on_terrain_conflict != "fly":
+                tried = f" (no placement without it in {fl['attempt'] + 1} draws)" if fl["attempt"] else ""
+                raise MissionError(conflict["message"] + tried)
+            warnings.append(conflict["message"] + " — flown anyway (mission.on_terrain_conflict=fly): it will crash")
+        mean_agl.append(plan["mean_agl_m"])
+        min_agl.append(plan["min_agl_m"])
         paths.append(p)
-        recs.append(_flight_record(m, p, P, wp, fl, (min_agl[-1], mean_agl[-1]), seed, fid, frame))
+        recs.append(_flight_record(mc, m, p, wp, fl, plan, conflict, seed, fid, region.frame))
     info = {"mean_agl_m": np.asarray(mean_agl), "min_agl_m": np.asarray(min_agl)}
     block = {
         "file": m.source,
         "relocated": mc.relocate,
-        "home_world_m": [hx, hy],
-        "warnings": m.warnings,
+        "home_world_m": list(geo["home_xy_m"]),
+        "warnings": warnings,
         "plan_home_wgs84": [geo["home_lon"], geo["home_lat"], m.home_amsl_m],
+        "path_model": mc.limits.manifest(),
+        "terrain_clearance_m": mc.terrain_clearance_m,
+        "on_terrain_conflict": mc.on_terrain_conflict,
         "config": dataclasses.asdict(mc),
     }
     return paths, info, recs, block
+
+
+def _check_holds(mc: MissionConfig, m) -> None:
+    """Refuse a hold or loiter longer than mission.max_duration_s (it would be simulated row by row)."""
+    for w in m.waypoints:
+        if not (0 <= w.hold_s <= mc.max_duration_s):
+            raise MissionError(
+                f"{w.source}: hold of {w.hold_s:g} s is longer than mission.max_duration_s = {mc.max_duration_s:g} s "
+                "(the whole flight is simulated at the row rate); shorten it or raise mission.max_duration_s"
+            )
+
+
+def _plan_flight(mc: MissionConfig, m, region, geo: dict, hf, seed: int, fid, speed0_mps: float):
+    """One flight: its variation drawn (again, with mission.on_terrain_conflict=redraw, until the
+    path clears the terrain), its waypoints, route and path, and its terrain check."""
+    hx, hy = geo["home_xy_m"]
+    attempts = mc.max_attempts if mc.on_terrain_conflict == "redraw" else 1
+    for attempt in range(attempts):
+        var = _flight_variation(mc, seed, fid, attempt)
+        hx_f, hy_f = hx + var["offset_xy_m"][0], hy + var["offset_xy_m"][1]
+        home_ground = float(_h(hf, hx_f, hy_f))
+        plan_home_amsl = m.home_amsl_m if m.home_amsl_m is not None else home_ground
+        amsl_shift = home_ground - plan_home_amsl if mc.relocate else 0.0
+        fl = {
+            **var,
+            "attempt": attempt,
+            "home_xy_m": (hx_f, hy_f),
+            "home_ground_m": home_ground,
+            "amsl_shift_m": amsl_shift,
+        }
+        wp = _flight_waypoints(mc, m.waypoints, geo, fl, hf, speed0_mps)
+        _check_in_dem(mc, m, region, geo, np.asarray(wp["pts"]), fid)
+        wp.update(_flight_route(mc, wp, hf))
+        try:
+            p = mpath.build_path(wp["route"], wp["route_waypoint"], wp["holds"], wp["speeds"], mc.limits)
+        except ValueError as err:
+            raise MissionError(f"{m.source}: {err}") from None
+        if p["duration_s"] > mc.max_duration_s:
+            raise MissionError(
+                f"{m.source}: flight {int(fid)} would last {p['duration_s']:.0f} s, longer than "
+                f"mission.max_duration_s = {mc.max_duration_s:g} s; raise it or cut the flight with "
+                "trajectory.duration_s"
+            )
+        plan, conflict = _terrain_check(mc, m, p, wp, hf, region.frame, fid)
+        if conflict is None:
+            break
+    return p, wp, fl, plan, conflict
+
+
+def _flight_route(mc: MissionConfig, wp: dict, hf) -> dict:
+    """The route through the waypoints: straight legs, and on a terrain-relative leg the
+    terrain-following profile's vertices (path.terrain_route). Returns route (k, 3), the waypoint
+    number of each vertex (−1 inside a leg) and the commanded height above terrain at each vertex
+    (NaN on altitude legs)."""
+    P = np.asarray(wp["pts"], np.float64)
+    route, wpv, agl = [P[0]], [0], [wp["agl_m"][0]]
+    lim = mc.limits
+    for k in range(len(P) - 1):
+        a, b = route[-1], P[k + 1]
+        terrain_leg = wp["refs"][k + 1] == TERRAIN and wp["kinds"][k + 1] not in ("land", "rtl")
+        if terrain_leg and np.hypot(*(b[:2] - a[:2])) >= 2 * mpath.TERRAIN_STEP_M:
+            agl0 = float(a[2] - _h(hf, a[0], a[1]))
+            verts, agl_v = mpath.terrain_route(
+                a, b, agl0, wp["agl_m"][k + 1], lambda x, y: _h(hf, x, y), wp["speeds"][k + 1], lim
+            )
+            route.extend(verts)
+            wpv.extend([-1] * (len(verts) - 1) + [k + 1])
+            agl.extend(agl_v)
+        else:
+            route.append(b)
+            wpv.append(k + 1)
+            agl.append(wp["agl_m"][k + 1])
+    return {"route": np.asarray(route), "route_waypoint": np.asarray(wpv), "route_agl_m": np.asarray(agl, float)}
+
+
+def _terrain_check(mc: MissionConfig, m, p: dict, wp: dict, hf, frame, fid):
+    """The planned path's height above the DEM every 0.2 s: its minimum and mean, and the worst
+    place where it comes closer than mission.terrain_clearance_m (None if nowhere). The final
+    descent to a landing and a take-off below the clearance are held only to their own heights."""
+    ts = np.arange(0.0, p["duration_s"], 0.2)
+    q = mpath.evaluate(p["breaks_s"], p["coef_m"], ts)
+    agl = q[:, 2] - _h(hf, q[:, 0], q[:, 1])
+    plan = {"min_agl_m": float(agl.min()), "mean_agl_m": float(agl.mean())}
+    n = len(wp["pts"])
+    leg = np.clip(np.searchsorted(p["waypoint_times_s"], ts, side="right") - 1, 0, n - 2)
+    need = np.full(len(ts), mc.terrain_clearance_m)
+    if wp["kinds"][-1] in ("land", "rtl"):
+        need[leg == n - 2] = 0.0  # the descent to the ground
+    if wp["kinds"][0] == "takeoff":
+        start_agl = float(agl[0])
+        need[leg == 0] = np.minimum(need[leg == 0], start_agl - 0.5)
+    short = need - agl
+    if short.max() <= 0:
+        return plan, None
+    i = int(np.flatnonzero(short > 0)[0])  # where the conflict begins
+    w = int(np.argmax(short))  # and how deep it gets
+    k = int(leg[i])
+    lon, lat = frame.to_wgs84(q[i, 0], q[i, 1])
+    src = wp["sources"]
+    msg = (
+        f"{m.source}: flight {int(fid)}, leg waypoint {k + 1} → {k + 2} ({src[k]} → {src[k + 1]}) comes closer to "
+        f"the terrain than mission.terrain_clearance_m = {mc.terrain_clearance_m:g} m from lat {float(lat):.5f}, "
+        f"lon {float(lon):.5f} (t = {ts[i]:.0f} s) on, up to {float(short[w]):.1f} m below it ({float(agl[w]):.1f} m "
+        "above the terrain); raise the waypoints, use terrain-relative altitudes, or set "
+        "mission.on_terrain_conflict=fly (flown, recorded as crashed) or redraw (with random offsets)"
+    )
+    conflict = {"message": msg, "leg": [k, k + 1], "lat": float(lat), "lon": float(lon), "t_s": float(ts[i]),
+                "min_agl_m": float(agl[w]), "below_clearance_m": float(short[w])}  # fmt: skip
+    return plan, conflict
 
 
 def _mission_geometry(mc: MissionConfig, m, hf, frame) -> dict:
@@ -198,9 +344,13 @@ def _mission_geometry(mc: MissionConfig, m, hf, frame) -> dict:
     }
 
 
-def _flight_variation(mc: MissionConfig, seed: int, fid) -> dict:
-    """This flight's random rotation (rad), speed scale, offset (m) and altitude offset (m), drawn from its key."""
-    k = jax.random.split(jax.random.fold_in(flight_key(seed, int(fid)), 0x3155), 5)
+def _flight_variation(mc: MissionConfig, seed: int, fid, attempt: int = 0) -> dict:
+    """This flight's random rotation (rad), speed scale, offset (m) and altitude offset (m), drawn from
+    its key (draw ``attempt`` > 0: a redraw after a terrain conflict)."""
+    key = jax.random.fold_in(flight_key(seed, int(fid)), 0x3155)
+    if attempt:
+        key = jax.random.fold_in(key, attempt)
+    k = jax.random.split(key, 5)
     u = [float(jax.random.uniform(kk)) for kk in k]
     rot = math.radians(mc.rotate_deg[0] + u[0] * (mc.rotate_deg[1] - mc.rotate_deg[0]))
     scale = mc.speed_scale[0] + u[1] * (mc.speed_scale[1] - mc.speed_scale[0])
@@ -217,7 +367,7 @@ def _flight_waypoints(mc: MissionConfig, wps, geo: dict, fl: dict, hf, speed0_mp
     home_ground, amsl_shift = fl["home_ground_m"], fl["amsl_shift_m"]
     scale, dalt = fl["speed_scale"], fl["altitude_offset_m"]
     c, s = math.cos(fl["rot_rad"]), math.sin(fl["rot_rad"])
-    pts, holds, speeds, kinds = [], [], [], []
+    pts, holds, speeds, kinds, refs, agl, sources = [], [], [], [], [], [], []
     cur_speed = speed0_mps
     for i, w in enumerate(wps):
         if w.speed_mps:
@@ -235,21 +385,31 @@ def _flight_waypoints(mc: MissionConfig, wps, geo: dict, fl: dict, hf, speed0_mp
         else:
             pz = float(_h(hf, px, py)) + w.alt_m
         pz += dalt
+        ref = w.alt_ref if w.kind != "rtl" else RELATIVE
         if w.kind in ("land", "rtl"):
-            if w.kind == "land" and pts:
-                pts.append((px, py, pts[-1][2]))  # fly there at the current height, then descend
-                holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("waypoint")
-            if w.kind == "rtl" and pts:
-                pts.append((px, py, pz))
-                holds.append(0.0), speeds.append(cur_speed * scale), kinds.append("rtl")
+            if pts:  # fly there at the current height (rtl: at its return height), then descend
+                pts.append((px, py, pts[-1][2] if w.kind == "land" else pz))
+                holds.append(0.0), speeds.append(cur_speed * scale), sources.append(w.source)
+                kinds.append("waypoint" if w.kind == "land" else "rtl"), refs.append(RELATIVE), agl.append(math.nan)
             pz = float(_h(hf, px, py)) + mc.land_agl_m
         pts.append((px, py, pz))
         holds.append(w.hold_s)
         speeds.append((cur_speed if w.kind not in ("land", "rtl") else min(cur_speed, 1.5)) * scale)
         kinds.append(w.kind)
+        refs.append(ref)
+        agl.append(w.alt_m + dalt if ref == TERRAIN and w.kind not in ("land", "rtl") else math.nan)
+        sources.append(w.source)
         if w.kind in ("land", "rtl"):
             break  # the flight ends on the ground's doorstep
-    return {"pts": pts, "holds": holds, "speeds": speeds, "kinds": kinds}
+    return {
+        "pts": pts,
+        "holds": holds,
+        "speeds": speeds,
+        "kinds": kinds,
+        "refs": refs,
+        "agl_m": agl,
+        "sources": sources,
+    }
 
 
 def _check_in_dem(mc: MissionConfig, m, region, geo: dict, P, fid) -> None:
@@ -271,33 +431,52 @@ def _check_in_dem(mc: MissionConfig, m, region, geo: dict, P, fid) -> None:
         )
 
 
-def _flight_record(m, p: dict, P, wp: dict, fl: dict, agl_m: tuple, seed: int, fid, frame) -> dict:
-    """The flight's manifest record: its waypoints, randomisation, planned AGL (min, mean; m) and seed."""
-    min_agl_m, mean_agl_m = agl_m
-    holds, speeds, kinds = wp["holds"], wp["speeds"], wp["kinds"]
+def _flight_record(
+    mc: MissionConfig, m, p: dict, wp: dict, fl: dict, plan: dict, conflict, seed: int, fid, frame
+) -> dict:
+    """The flight's manifest record: its resolved waypoints and route (unrounded: the evaluation
+    rebuilds the reference from them), the path model's timing, randomisation, planned height above
+    terrain (min, mean; m), any terrain conflict and the seed."""
+    P = np.asarray(wp["pts"], np.float64)
     ox, oy = fl["offset_xy_m"]
     lon_w, lat_w = frame.to_wgs84(P[:, 0], P[:, 1])
-    return {
+    rec = {
         "type": "mission",
         "mission_file": m.source,
         "duration": p["duration_s"],
-        "waypoints_world": [[float(v) for v in row] for row in P],  # unrounded: the reference rebuilds exactly
+        "path_model": mpath.MODEL,
+        "acceptance_radius_m": mc.acceptance_radius_m,
+        "waypoints_world": [[float(v) for v in row] for row in P],
         "waypoints_wgs84": [[float(a), float(b), round(float(z), 3)] for a, b, z in zip(lon_w, lat_w, P[:, 2])],
-        "waypoint_kinds": kinds,
-        "holds_s": [float(h) for h in holds],
-        "speeds_mps": [float(v) for v in speeds],
+        "waypoint_kinds": wp["kinds"],
+        "waypoint_altitude_refs": wp["refs"],
+        "waypoint_agl_m": [None if math.isnan(v) else float(v) for v in wp["agl_m"]],
+        "waypoint_sources": wp["sources"],
+        "holds_s": [float(h) for h in wp["holds"]],
+        "speeds_mps": [float(v) for v in wp["speeds"]],
+        "route_world": [[float(v) for v in row] for row in wp["route"]],
+        "route_waypoint": [int(v) for v in wp["route_waypoint"]],
+        "route_agl_m": [None if math.isnan(v) else float(v) for v in wp["route_agl_m"]],
+        "waypoint_times_s": p["waypoint_times_s"],
+        "stops": p["stops"],
+        "blend_m": p["blend_m"],
         "peak_speed_mps": p["peak_speed_mps"],
         "peak_accel_mps2": p["peak_accel_mps2"],
+        "peak_jerk_mps3": p["peak_jerk_mps3"],
         "offset_m": [ox, oy],
         "rotation_deg": math.degrees(fl["rot_rad"]),
         "speed_scale": fl["speed_scale"],
         "altitude_offset_m": fl["altitude_offset_m"],
-        "planned_min_agl_m": min_agl_m,
-        "planned_mean_agl_m": mean_agl_m,
-        "reference": "piecewise polynomial (quintic position, cubic yaw) through the waypoints; see docs/flights.md",
+        "draws": fl["attempt"] + 1,
+        "planned_min_agl_m": plan["min_agl_m"],
+        "planned_mean_agl_m": plan["mean_agl_m"],
+        "reference": "px4_straight_legs: straight legs, corner blends, jerk-limited speed; see docs/flights.md",
         "seed": {
             "seed": int(seed),
             "flight_id": int(fid),
             "key": "jax.random.fold_in(PRNGKey(seed), flight_id)",
         },
     }
+    if conflict is not None:
+        rec["terrain_conflict"] = {k: v for k, v in conflict.items() if k != "message"}
+    return rec

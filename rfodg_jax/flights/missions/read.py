@@ -86,6 +86,12 @@ def read_mission(path, loiter_unlimited_s: float = 30.0) -> Mission:
         m = read_csv(p)
     else:
         raise MissionError(f"{p}: unknown mission format {suffix!r} (use a QGroundControl .plan, .kml or .csv)")
+    has_home = m.home_lat_deg is not None and m.home_lon_deg is not None
+    if m.waypoints and not has_home and all(math.isnan(w.lat_deg) for w in m.waypoints):
+        raise MissionError(
+            f"{p}: no item has a position and the plan has no planned home (e.g. a take-off at home followed "
+            "by a return to launch), so there is nowhere to fly"
+        )
     if len(m.waypoints) < 2:
         raise MissionError(
             f"{p}: the mission has {len(m.waypoints)} flyable waypoint(s); at least 2 are needed"
@@ -94,8 +100,28 @@ def read_mission(path, loiter_unlimited_s: float = 30.0) -> Mission:
     return m
 
 
-def _num(v):
-    return None if v is None else float(v)
+def _num(v, where: str = "", what: str = "value"):
+    """``v`` as a float (None stays None); anything else that is not a finite number is an error
+    naming the item."""
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+        raise MissionError(f"{where}: {what} is {v!r}, not a number")
+    try:
+        x = float(v)
+    except ValueError:
+        raise MissionError(f"{where}: {what} is {v!r}, not a number") from None
+    if not math.isfinite(x):
+        raise MissionError(f"{where}: {what} is {v!r}, not a finite number")
+    return x
+
+
+def _check_position(lat, lon, where: str) -> None:
+    """A WGS84 position in range (NaN: "here", for take-off and land items)."""
+    if math.isnan(lat) and math.isnan(lon):
+        return
+    if not (-90.0 <= lat <= 90.0) or not (-180.0 <= lon <= 180.0):
+        raise MissionError(f"{where}: latitude {lat} / longitude {lon} is outside [-90, 90] / [-180, 180]")
 
 
 def read_plan(p: Path, loiter_unlimited_s: float = 30.0) -> Mission:
@@ -103,17 +129,30 @@ def read_plan(p: Path, loiter_unlimited_s: float = 30.0) -> Mission:
         doc = json.loads(p.read_text())
     except (OSError, ValueError) as e:
         raise MissionError(f"{p} is not a readable JSON plan: {e}") from None
-    if doc.get("fileType") != "Plan" or "mission" not in doc:
+    if not isinstance(doc, dict):
+        raise MissionError(f"{p} is not a QGroundControl plan: it holds a JSON {type(doc).__name__}, not an object")
+    if doc.get("fileType") != "Plan" or not isinstance(doc.get("mission"), dict):
         raise MissionError(f"{p} is not a QGroundControl plan (fileType {doc.get('fileType')!r}, expected 'Plan')")
     mis = doc["mission"]
     home = mis.get("plannedHomePosition") or [None, None, None]
+    if not isinstance(home, list) or len(home) < 3:
+        raise MissionError(f"{p}: plannedHomePosition is {home!r}, not [lat, lon, alt]")
+    home = [_num(v, f"{p.name} plannedHomePosition", "a coordinate") for v in home[:3]]
     if home[0] is not None and abs(home[0]) < 1e-12 and abs(home[1]) < 1e-12:
         home = [None, None, None]  # QGC writes 0, 0 when the plan has no home
-    speed = _num(mis.get("hoverSpeed")) or _num(mis.get("cruiseSpeed"))
-    m = Mission(str(p), [], _num(home[0]), _num(home[1]), _num(home[2]), speed)
+    if home[0] is not None:
+        _check_position(home[0], home[1], f"{p.name} plannedHomePosition")
+    speed = _num(mis.get("hoverSpeed"), p.name, "hoverSpeed") or _num(mis.get("cruiseSpeed"), p.name, "cruiseSpeed")
+    m = Mission(str(p), [], home[0], home[1], home[2], speed)
     state = {"speed": None}
-    for i, item in enumerate(mis.get("items", [])):
-        _plan_item(m, item, f"{p.name} item {i + 1}", state, loiter_unlimited_s)
+    items = mis.get("items", [])
+    if not isinstance(items, list):
+        raise MissionError(f"{p}: mission.items is a JSON {type(items).__name__}, not a list")
+    for i, item in enumerate(items):
+        where = f"{p.name} item {i + 1}"
+        if not isinstance(item, dict):
+            raise MissionError(f"{where} is a JSON {type(item).__name__}, not an object")
+        _plan_item(m, item, where, state, loiter_unlimited_s)
     return m
 
 
@@ -144,10 +183,13 @@ def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
             _plan_item(m, sub, f"{where} ({kind} item {j + 1})", state, loiter_unlimited_s)
         return
     cmd = item.get("command")
-    params = list(item.get("params") or []) + [None] * 7
+    raw = item.get("params") or []
+    if not isinstance(raw, list):
+        raise MissionError(f"{where}: params is {raw!r}, not a list")
+    params = [_num(v, where, f"param {k + 1}") for k, v in enumerate(raw)] + [None] * 7
     if cmd == CHANGE_SPEED:
-        if params[1] is not None and float(params[1]) > 0:
-            state["speed"] = float(params[1])
+        if params[1] is not None and params[1] > 0:
+            state["speed"] = params[1]
         return
     if cmd not in (TAKEOFF, VTOL_TAKEOFF, WAYPOINT, LOITER_UNLIM, LOITER_TURNS, LOITER_TIME, RTL, LAND, VTOL_LAND):
         name = _SKIPPED.get(cmd, "unknown")
@@ -160,13 +202,14 @@ def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
     if cmd == RTL:
         m.waypoints.append(Waypoint(math.nan, math.nan, math.nan, RELATIVE, 0.0, state["speed"], "rtl", where))
         return
-    lat, lon = _num(params[4]), _num(params[5])
-    alt = _num(item.get("Altitude")) if item.get("Altitude") is not None else _num(params[6])
+    lat, lon = params[4], params[5]
+    alt = _num(item.get("Altitude"), where, "Altitude") if item.get("Altitude") is not None else params[6]
     kind = {TAKEOFF: "takeoff", VTOL_TAKEOFF: "takeoff", LAND: "land", VTOL_LAND: "land"}.get(cmd, "waypoint")
     if kind in ("takeoff", "land") and (lat is None or (abs(lat) < 1e-12 and abs(lon or 0) < 1e-12)):
         lat = lon = math.nan  # at home (takeoff) or where the vehicle is (land)
     if lat is None or lon is None:
         raise MissionError(f"{where}: MAV_CMD {cmd} has no latitude/longitude")
+    _check_position(lat, lon, where)
     ref = _alt_ref(item, where)
     if alt is None:
         if kind != "land":
@@ -174,7 +217,9 @@ def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
         alt, ref = 0.0, TERRAIN
     hold = 0.0
     if cmd in (WAYPOINT, LOITER_TIME):
-        hold = float(params[0] or 0.0)
+        hold = params[0] or 0.0
+        if hold < 0:
+            raise MissionError(f"{where}: hold time (param 1) is {hold:g} s, below 0")
     elif cmd in (LOITER_UNLIM, LOITER_TURNS):
         hold = loiter_unlimited_s
         m.warnings.append(
@@ -215,9 +260,10 @@ def read_kml(p: Path) -> Mission:
             "clampToSeaFloor": AMSL,
         }.get(mode, AMSL)
         for k, tok in enumerate((ls.findtext(f"{KML}coordinates") or "").split()):
-            v = [float(x) for x in tok.split(",")]
+            where = f"{p.name} LineString vertex {k + 1}"
+            v = _kml_tuple(tok.split(","), where)
             alt = v[2] if len(v) > 2 and mode not in ("clampToGround",) else 0.0
-            m.waypoints.append(Waypoint(v[1], v[0], alt, ref, source=f"{p.name} LineString vertex {k + 1}"))
+            m.waypoints.append(Waypoint(v[1], v[0], alt, ref, source=where))
         if m.waypoints:
             break
     if not m.waypoints:
@@ -225,10 +271,9 @@ def read_kml(p: Path) -> Mission:
             mode = (tr.findtext(f"{KML}altitudeMode") or tr.findtext(f"{GX}altitudeMode") or "absolute").strip()
             ref = TERRAIN if mode.startswith(("relative", "clamp")) else AMSL
             for k, c in enumerate(tr.iter(f"{GX}coord")):
-                v = [float(x) for x in c.text.split()]
-                m.waypoints.append(
-                    Waypoint(v[1], v[0], v[2] if len(v) > 2 else 0.0, ref, source=f"{p.name} gx:coord {k + 1}")
-                )
+                where = f"{p.name} gx:coord {k + 1}"
+                v = _kml_tuple((c.text or "").split(), where)
+                m.waypoints.append(Waypoint(v[1], v[0], v[2] if len(v) > 2 else 0.0, ref, source=where))
             if m.waypoints:
                 break
     if not m.waypoints:
@@ -236,12 +281,24 @@ def read_kml(p: Path) -> Mission:
     return m
 
 
+def _kml_tuple(parts: list, where: str) -> list:
+    """A KML coordinate tuple (lon, lat[, alt]) as numbers in range."""
+    if len(parts) < 2:
+        raise MissionError(f"{where}: coordinate {' '.join(parts)!r} is not lon, lat[, alt]")
+    v = [_num(x, where, "coordinate") for x in parts[:3]]
+    _check_position(v[1], v[0], where)
+    return v
+
+
 def read_csv(p: Path) -> Mission:
     """Header row with lat, lon, alt (AMSL m) and optionally speed (m/s) and alt_ref (relative|amsl|terrain)."""
     try:
-        rows = list(csv.DictReader(p.open(newline="")))
+        with p.open(newline="", encoding="utf-8-sig") as f:
+            rows = list(csv.DictReader(f))
     except OSError as e:
         raise MissionError(f"{p} is not readable: {e}") from None
+    except UnicodeDecodeError as e:
+        raise MissionError(f"{p} is not UTF-8 text (byte {e.start}: {e.reason}); save it as UTF-8 CSV") from None
     if not rows:
         raise MissionError(f"{p}: no rows")
     keys = {k.strip().lower(): k for k in rows[0]}
@@ -252,20 +309,15 @@ def read_csv(p: Path) -> Mission:
     kspd, kref = pick("speed", "speed_mps"), pick("alt_ref", "altitude_ref")
     m = Mission(str(p), [])
     for k, r in enumerate(rows):
-        try:
-            ref = r[kref].strip().lower() if kref and r[kref] else AMSL
-            if ref not in (RELATIVE, AMSL, TERRAIN):
-                raise ValueError(f"alt_ref {ref!r}")
-            m.waypoints.append(
-                Waypoint(
-                    float(r[klat]),
-                    float(r[klon]),
-                    float(r[kalt]),
-                    ref,
-                    speed_mps=float(r[kspd]) if kspd and r[kspd] else None,
-                    source=f"{p.name} row {k + 2}",
-                )
-            )
-        except ValueError as e:
-            raise MissionError(f"{p} row {k + 2}: {e}") from None
+        where = f"{p.name} row {k + 2}"
+        missing = [c for c in (klat, klon, kalt) if r.get(c) in (None, "")]
+        if missing:
+            raise MissionError(f"{where}: missing {', '.join(missing)}")
+        ref = r[kref].strip().lower() if kref and r.get(kref) else AMSL
+        if ref not in (RELATIVE, AMSL, TERRAIN):
+            raise MissionError(f"{where}: alt_ref {ref!r} is not relative, amsl or terrain")
+        lat, lon = _num(r[klat], where, "lat"), _num(r[klon], where, "lon")
+        _check_position(lat, lon, where)
+        spd = _num(r[kspd], where, "speed") if kspd and r.get(kspd) else None
+        m.waypoints.append(Waypoint(lat, lon, _num(r[kalt], where, "alt"), ref, speed_mps=spd, source=where))
     return m
