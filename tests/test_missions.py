@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import MISSIONS, SHARED_DATA, TINY, cfg, hills, write_tif
+from conftest import MISSIONS, SHARED_DATA, TAIF_DEM, TINY, cfg, hills, write_tif
 from rasterio.transform import from_origin
 
 from rfodg_jax.core.errors import ConfigError
@@ -50,7 +50,8 @@ def test_flyable_plans_fly_relocated_and_are_refused_in_place(region, name, n_wa
     trajs, info, dur, recs, block = plan_flights(mc, region, 0, [0, 1])
     assert any(warning in w for w in block["warnings"])
     assert len(recs[0]["waypoints_world"]) >= n_waypoints and dur[0] > 10
-    assert recs[0]["peak_speed_mps"] <= 12.0 + 1e-6 and recs[0]["peak_accel_mps2"] <= 4.0 * 1.03
+    # along the path and across it (in the blends) each within mission.max_accel_mps2 = 3 m/s²
+    assert recs[0]["peak_speed_mps"] <= 12.0 + 1e-6 and recs[0]["peak_accel_mps2"] <= 3.0 * np.sqrt(2)
     # Relocated: the home (the takeoff, or the first waypoint) sits at the region centre.
     x0, y0, x1, y1 = region.heightfield().bounds_m()
     assert block["home_world_m"] == [pytest.approx((x0 + x1) / 2), pytest.approx((y0 + y1) / 2)]
@@ -238,3 +239,62 @@ def test_several_missions_in_one_batch(region):
     assert [r["mission_file"] for r in recs] == [str(a), str(b), str(a), str(b)]
     assert trajs.breaks_s.shape[0] == 4 and block["file"] == [str(a), str(b)]
     assert dur[0] == pytest.approx(dur[2], rel=0.5) and dur[1] != dur[0]
+
+
+@pytest.mark.parametrize("turn_deg", [30.0, 60.0, 90.0, 120.0, 130.0])
+def test_corner_blends_keep_lateral_acceleration_and_jerk_within_the_limits(turn_deg):
+    """At any turn angle the blend slows the vehicle so that v²κ ≤ a_max and the jerk stays near
+    j_max (sampled numerically from the reference's derivatives)."""
+    from scipy.interpolate import PPoly
+
+    th = np.radians(turn_deg)
+    P = np.array([[0.0, 0, 100], [200.0, 0, 100], [200.0 + 200 * np.cos(th), 200 * np.sin(th), 100]])
+    lim = mpath.PathLimits()
+    p = mpath.build_path(P, np.arange(3), np.zeros(3), np.full(3, 10.0), lim)
+    assert p["stops"] == [0, 2] and p["blend_m"][1] == lim.acceptance_radius_m
+    pp = PPoly(np.moveaxis(p["coef_m"], 0, 1), p["breaks_s"])
+    t = np.linspace(0, p["duration_s"], 40001)
+    a, j = (np.linalg.norm(pp.derivative(k)(t), axis=1) for k in (2, 3))
+    assert a.max() <= lim.max_accel_mps2 * np.sqrt(2) and j.max() <= lim.max_jerk_mps3 * 1.5
+
+
+def test_sharp_turns_are_stops_that_take_no_longer_than_a_stop():
+    """An out-and-back (a 179.9° turn) stops at the turn point: it takes about what two straight
+    legs with a stop take, not the crawl a curvature limit at a kink would impose."""
+    lim = mpath.PathLimits()
+    for angle in (179.9, 180.0 - 1e-12):
+        th = np.radians(angle)
+        P = np.array([[0.0, 0, 100], [300.0, 0, 100], [300.0 + 300 * np.cos(th), 300 * np.sin(th), 100]])
+        p = mpath.build_path(P, np.arange(3), np.zeros(3), np.full(3, 10.0), lim)
+        assert p["stops"] == [0, 1, 2]
+        straight = 600.0 / 10.0 + lim.stop_s
+        assert straight < p["duration_s"] < straight + 4 * (10.0 / lim.max_accel_mps2) + 3 * lim.filter_s
+
+
+def test_duplicate_waypoints_and_a_land_here_fly_smoothly_and_land_from_a_stop_above_the_point(tmp_path):
+    """A waypoint repeated, and a land without a position (land here): merged, no kink; the
+    vehicle stops above the landing point and descends vertically (as PX4 does)."""
+    if not TAIF_DEM.exists():
+        pytest.skip(f"real Taif SRTM DEM not found at {TAIF_DEM}")
+    from test_px4_missions import HOME, item, write_plan
+
+    items = [item(22, *HOME, 300.0), item(16, 21.3030, 40.2080, 300.0), item(16, 21.3030, 40.2080, 300.0),
+             item(16, 21.2960, 40.2150, 300.0), {**item(21, 0.0, 0.0, 0.0), "AltitudeMode": None}]  # fmt: skip
+    p = write_plan(tmp_path / "land_here.plan", items, (*HOME, 704.0), 10.0)
+    region = terrain.load_region(TAIF_DEM)
+    trajs, info, dur, recs, block = plan_flights(MissionConfig(file=str(p)), region, 0, [0])
+    r = recs[0]
+    assert r["waypoint_kinds"] == ["takeoff", "waypoint", "waypoint", "land"]  # the duplicate merged
+    assert r["peak_accel_mps2"] <= 3.0 * np.sqrt(2) and r["peak_jerk_mps3"] <= 4.0 * 3
+    W = np.asarray(r["waypoints_world"])
+    assert np.hypot(*(W[-1][:2] - W[-2][:2])) < 1e-6 and r["stops"][-2:] == [2, 3]
+    t = np.linspace(r["waypoint_times_s"][2], dur[0], 400)
+    q = mpath.evaluate(np.asarray(trajs.breaks_s[0], np.float64), np.asarray(trajs.coef_m[0], np.float64), t)
+    assert np.hypot(q[:, 0] - W[-1][0], q[:, 1] - W[-1][1]).max() < 0.05  # the descent is vertical
+
+
+def test_a_negative_speed_is_refused_naming_the_row(tmp_path):
+    p = tmp_path / "neg.csv"
+    p.write_text("lat,lon,alt,speed\n21.3,40.2,900,5\n21.31,40.21,900,-3\n")
+    with pytest.raises(MissionError, match=r"neg.csv row 3: speed is -3 m/s; a speed must be > 0"):
+        read_mission(p)

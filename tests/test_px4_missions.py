@@ -15,7 +15,6 @@ import pytest
 import rasterio
 from conftest import TAIF_DEM, cfg
 
-from rfodg_jax.core.errors import RfodgError
 from rfodg_jax.dataset.reader import Dataset
 from rfodg_jax.flights.missions.read import MissionError, read_mission
 from rfodg_jax.job.generate import generate
@@ -181,12 +180,24 @@ def test_redraw_draws_the_offset_again_until_the_path_clears(plans, tmp_path):
 
     region = terrain.load_region(TAIF_DEM)
     mc = MissionConfig(file=str(plans["ridge"]), offset_m=1000.0, margin_m=0.0)
-    with pytest.raises(RfodgError):
+    with pytest.raises(MissionError, match=r"comes closer to the terrain than mission\.terrain_clearance_m"):
         plan_flights(mc, region, 0, np.arange(6))
     mc = MissionConfig(**{**mc.__dict__, "on_terrain_conflict": "redraw"})
     _, info, _, recs, _ = plan_flights(mc, region, 0, np.arange(6))
-    assert np.all(info["min_agl_m"] >= 10.0 - 1e-6)
     assert max(r["draws"] for r in recs) > 1
+    for tr in trajs_points(recs):  # every path clears the source DEM (rasterio)
+        lon, lat = region.frame.to_wgs84(tr[:, 0], tr[:, 1])
+        assert np.all(tr[:, 2] - dem_m(lat, lon) >= 10.0 - 5.0)  # nearest SRTM cell vs bilinear: ±5 m on slopes
+
+
+def trajs_points(recs):
+    """Each flight's route sampled every 2 m along its straight legs (world x, y, z)."""
+    out = []
+    for r in recs:
+        R = np.asarray(r["route_world"])
+        seg = [np.linspace(a, b, max(2, int(np.linalg.norm(b - a) / 2))) for a, b in itertools.pairwise(R)]
+        out.append(np.concatenate(seg))
+    return out
 
 
 def _distance_to_polyline(X, W):

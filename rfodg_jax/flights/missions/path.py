@@ -15,8 +15,9 @@
   capped by ``max_speed_mps``, by √(a_max / κ) in the blends (lateral acceleration ≤ a_max), by
   the climb and descent rate limits on sloping parts, and brought to rest at stops with
   acceleration ≤ a_max. That accel-limited profile, as arc length s(t), is then filtered with a
-  moving average of width T = a_max / j_max: the acceleration becomes continuous and piecewise
-  linear with jerk ≤ j_max (a box filter turns a step in acceleration into a ramp of slope a/T),
+  moving average of width T = 2 a_max / j_max: the acceleration becomes continuous and piecewise
+  linear with jerk ≤ j_max (a box filter turns a step in acceleration, at most 2 a_max, into a ramp
+  of slope ≤ j_max),
   the geometry is unchanged (only the timing is filtered), and every stop keeps the vehicle at rest
   on its waypoint for its whole hold (each wait is lengthened by T, which the filter rounds off).
 * **Representation.** Positions on that timing are sampled every ``KNOT_DT_S`` and interpolated by
@@ -33,7 +34,7 @@ import math
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PPoly, make_interp_spline
-from scipy.ndimage import minimum_filter1d, uniform_filter1d
+from scipy.ndimage import maximum_filter1d, minimum_filter1d, uniform_filter1d
 
 MODEL = "px4_straight_legs"
 YAW_DT_S = 0.1
@@ -82,8 +83,9 @@ def terrain_route(p0, p1, agl0_m: float, agl1_m: float, height_fn, speed_mps: fl
     du = length / (n - 1)
     ground = np.asarray(height_fn(xy[:, 0], xy[:, 1]), np.float64)
     agl = agl0_m + u * (agl1_m - agl0_m)
-    w = max(1, int(round(lim.terrain_smoothing_m / max(du, 1e-9))))
-    target = uniform_filter1d(_moving_max(ground, w), w, mode="nearest") + agl
+    # an odd window: the mean over it of the maxima over it covers every point (crests stay above)
+    w = 2 * (int(round(lim.terrain_smoothing_m / max(du, 1e-9))) // 2) + 1
+    target = uniform_filter1d(maximum_filter1d(ground, size=w, mode="nearest"), w, mode="nearest") + agl
     up, down = lim.max_climb_mps / speed_mps * du, lim.max_descent_mps / speed_mps * du
     z = target.copy()
     for i in range(n - 2, -1, -1):  # climb early enough to be at the target when the terrain rises
@@ -94,29 +96,26 @@ def terrain_route(p0, p1, agl0_m: float, agl1_m: float, height_fn, speed_mps: fl
     return np.c_[xy, z][1:], agl[1:]
 
 
-def _moving_max(x, w: int):
-    from scipy.ndimage import maximum_filter1d
-
-    return maximum_filter1d(x, size=w, mode="nearest")
-
-
-def build_path(route_w, wp_of_vertex, holds_s, speeds_mps, lim: PathLimits) -> dict:
+def build_path(route_w, wp_of_vertex, holds_s, speeds_mps, lim: PathLimits, stops_at=()) -> dict:
     """The reference of one mission flight.
 
     route_w (m, 3) world m: the route's vertices, the waypoints among them (``wp_of_vertex`` (m,):
     the waypoint's number, −1 for a terrain-profile vertex; vertex 0 is waypoint 0, the last the
-    last waypoint); holds_s, speeds_mps (n,) per waypoint (speed: toward it). Returns a dict of
+    last waypoint); holds_s, speeds_mps (n,) per waypoint (speed: toward it, > 0); ``stops_at``:
+    waypoints flown as stops besides the start, the end and the holds. Returns a dict of
     NumPy arrays for :func:`rfodg_jax.flights.waypoint_path.stack_paths` and what the manifest
     records (peak speed, acceleration and jerk, the time each waypoint is passed, the blends)."""
     route = np.asarray(route_w, np.float64)
     wpv = np.asarray(wp_of_vertex, np.int64)
     holds, speeds = np.asarray(holds_s, np.float64), np.asarray(speeds_mps, np.float64)
+    if len(holds) < 2 or np.any(~(speeds[1:] > 0)):
+        raise ValueError("a mission path needs at least two waypoints and a speed > 0 toward each")
     dense = _densify(route, wpv, speeds, lim)
-    stops = _stops(dense, holds)
-    blends = _blend_corners(dense, stops, lim)
-    v_lim = _speed_limits(dense, stops, lim)
+    stops = _stops(dense, holds) | {int(k) for k in stops_at}
+    blends, ranges = _blend_corners(dense, stops, lim)
+    v_lim = _speed_limits(dense, stops, ranges, lim)
     t_grid, s_grid = _timing(dense, v_lim, stops, holds, lim)
-    breaks, coef = _spline(dense, t_grid, s_grid)
+    breaks, coef = _spline(dense, t_grid, s_grid, stops)
     path = {
         "breaks_s": breaks,
         "coef_m": coef,
@@ -136,26 +135,19 @@ def _densify(route, wpv, speeds, lim: PathLimits) -> dict:
     """The route sampled every ≤ DS_M along its segments: points, cruise speed toward the next
     waypoint, and the sample index of each waypoint."""
     pts, spd, wp_sample = [route[:1]], [np.zeros(1)], {0: 0}
-    wp_after = np.empty(len(route), np.int64)  # the first waypoint at or after each vertex
-    nxt = wpv[-1]
-    for i in range(len(route) - 1, -1, -1):
-        nxt = wpv[i] if wpv[i] >= 0 else nxt
-        wp_after[i] = nxt
     count = 1
     ends = np.flatnonzero(wpv >= 0)
     for i0, i1 in itertools.pairwise(ends):  # leg by leg, waypoint to waypoint
         a, b = route[i0], route[i1]
-        n = max(1, int(math.ceil(np.linalg.norm(b - a) / DS_M)))
+        terrain_leg = i1 - i0 > 1  # straight over the ground, its height a smooth curve through the profile
+        uh = np.r_[0.0, np.cumsum(np.hypot(*np.diff(route[i0 : i1 + 1, :2], axis=0).T))] if terrain_leg else None
+        n = max(1, int(math.ceil((uh[-1] if terrain_leg else np.linalg.norm(b - a)) / DS_M)))
         u = np.arange(1, n + 1) / n
         seg = a + u[:, None] * (b - a)
-        if i1 - i0 > 1:  # a terrain-following leg: straight over the ground, its height a smooth curve
-            uh = np.r_[0.0, np.cumsum(np.hypot(*np.diff(route[i0 : i1 + 1, :2], axis=0).T))]
-            n = max(1, int(math.ceil(uh[-1] / DS_M)))
-            u = np.arange(1, n + 1) / n
-            seg = a + u[:, None] * (b - a)
+        if terrain_leg:
             seg[:, 2] = CubicSpline(uh / uh[-1], route[i0 : i1 + 1, 2], bc_type="natural")(u)
         pts.append(seg)
-        spd.append(np.full(n, min(float(speeds[wp_after[i1]]), lim.max_speed_mps)))
+        spd.append(np.full(n, min(float(speeds[wpv[i1]]), lim.max_speed_mps)))
         count += n
         wp_sample[int(wpv[i1])] = count - 1
     X = np.concatenate(pts)
@@ -185,11 +177,12 @@ def _stops(dense: dict, holds) -> set:
     return stops
 
 
-def _blend_corners(dense: dict, stops: set, lim: PathLimits) -> list:
-    """Replace each pass-through waypoint's corner by a quintic Hermite blend (in place); returns
-    the blend half-length d per waypoint (0 at stops), m."""
+def _blend_corners(dense: dict, stops: set, lim: PathLimits):
+    """Replace each pass-through waypoint's corner by a quintic Hermite blend (in place); a corner
+    too short to blend becomes a stop (added to ``stops``). Returns the blend half-length d per
+    waypoint (0 at stops), m, and the blends' sample ranges."""
     X, s, ws = dense["X"], dense["s"], dense["wp_sample"]
-    out = [0.0] * len(ws)
+    out, ranges = [0.0] * len(ws), []
     for k in range(1, len(ws) - 1):
         if k in stops:
             continue
@@ -197,6 +190,7 @@ def _blend_corners(dense: dict, stops: set, lim: PathLimits) -> list:
         d = min(lim.acceptance_radius_m, 0.45 * (s[jw] - s[ws[k - 1]]), 0.45 * (s[ws[k + 1]] - s[jw]))
         ja, jb = int(np.searchsorted(s, s[jw] - d)), int(np.searchsorted(s, s[jw] + d))
         if d < 2 * DS_M or jb - ja < 3:
+            stops.add(k)  # no room for a blend: arrive at rest and turn there
             continue
         ta, tb = _tangent(X, ja, -1), _tangent(X, jb, +1)
         L = s[jb] - s[ja]
@@ -206,8 +200,9 @@ def _blend_corners(dense: dict, stops: set, lim: PathLimits) -> list:
         h3 = -4 * tau**3 + 7 * tau**4 - 3 * tau**5
         X[ja : jb + 1] = h0 * X[ja] + h1 * L * ta + (1 - h0) * X[jb] + h3 * L * tb
         out[k] = float(d)
+        ranges.append((ja, jb))
     dense["s"] = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))]
-    return out
+    return out, ranges
 
 
 def _tangent(X, j: int, side: int, reach: int = 4):
@@ -218,21 +213,29 @@ def _tangent(X, j: int, side: int, reach: int = 4):
     return d / n if n > 0 else d
 
 
-def _speed_limits(dense: dict, stops: set, lim: PathLimits) -> np.ndarray:
-    """The highest speed allowed at each sample: cruise, lateral acceleration in curves, climb and
-    descent rates, rest at stops — eroded over the jerk filter's reach so the filtered profile
-    keeps within them."""
+def _speed_limits(dense: dict, stops: set, ranges: list, lim: PathLimits) -> np.ndarray:
+    """The highest speed allowed at each sample: cruise; in the corner blends, lateral acceleration
+    v²κ ≤ a_max and lateral jerk v³|dκ/ds| ≤ j_max; climb and descent rates; rest at stops —
+    eroded over the jerk filter's reach so the filtered profile keeps within them. Straight legs
+    and terrain-following legs (a gentle vertical curve) have no curvature cap."""
     X, s = dense["X"], dense["s"]
     ds = np.maximum(np.gradient(s), 1e-9)
-    Xs = uniform_filter1d(X, 9, axis=0, mode="nearest")  # curvature of the curve, not of the sampling
-    d1 = np.gradient(Xs, axis=0) / ds[:, None]
-    d2 = np.gradient(d1, axis=0) / ds[:, None]
-    kappa = np.linalg.norm(np.cross(d1, d2), axis=1) / np.maximum(np.linalg.norm(d1, axis=1), 1e-9) ** 3
-    v = np.minimum(dense["cruise"], np.sqrt(lim.max_accel_mps2 / np.maximum(kappa, 1e-9)))
+    v = dense["cruise"].copy()
+    for ja, jb in ranges:
+        Xs = uniform_filter1d(X[max(ja - 8, 0) : jb + 9], 9, axis=0, mode="nearest")  # the curve, not the sampling
+        dsb = ds[max(ja - 8, 0) : jb + 9]
+        d1 = np.gradient(Xs, axis=0) / dsb[:, None]
+        d2 = np.gradient(d1, axis=0) / dsb[:, None]
+        kappa = np.linalg.norm(np.cross(d1, d2), axis=1) / np.maximum(np.linalg.norm(d1, axis=1), 1e-9) ** 3
+        dk = np.abs(np.gradient(kappa) / dsb)
+        cap = np.minimum(np.sqrt(lim.max_accel_mps2 / np.maximum(kappa, 1e-9)),
+                         np.cbrt(lim.max_jerk_mps3 / np.maximum(dk, 1e-12)))  # fmt: skip
+        sl = slice(max(ja - 8, 0), jb + 9)
+        v[sl] = np.minimum(v[sl], cap)
     dz = np.gradient(X[:, 2]) / ds
     rate = np.where(dz > 0, lim.max_climb_mps, lim.max_descent_mps)
     v = np.minimum(v, rate / np.maximum(np.abs(dz), 1e-9))
-    reach = max(1, int(math.ceil(lim.max_speed_mps * lim.filter_s / DS_M)))
+    reach = max(1, int(math.ceil(lim.max_speed_mps * lim.filter_s / 2 / DS_M)))  # ±T/2 of the moving average
     v = minimum_filter1d(v, size=2 * reach + 1, mode="nearest")
     v[0] = v[-1] = 0.0  # rest at the stops (the acceleration passes brake into them)
     for k in stops:
@@ -277,15 +280,27 @@ def _timing(dense: dict, v_lim, stops: set, holds, lim: PathLimits):
     return grid, np.maximum.accumulate(smooth)
 
 
-def _spline(dense: dict, t_grid, s_grid):
+def _spline(dense: dict, t_grid, s_grid, stops: set):
     """Positions along the route at the filtered timing, every KNOT_DT_S → a quintic spline at rest
     at both ends, as PPoly pieces (breaks_s (K+1,), coef_m (K, 6, 3))."""
     T = t_grid[-1]
     n = max(6, int(math.ceil(T / KNOT_DT_S)) + 1)
     tk = np.linspace(0.0, T, n)
-    sk = np.interp(tk, t_grid, s_grid)
     X, s = dense["X"], dense["s"]
-    pk = np.stack([np.interp(sk, s, X[:, j]) for j in range(3)], -1)
+    sk = np.clip(np.interp(tk, t_grid, s_grid), 0.0, s[-1])
+    # Cubic, not linear, between the dense samples (at low speed the knots are closer than the
+    # samples), stop to stop: a stop may sit on a corner, which a spline must not round off.
+    pk = np.full((n, 3), np.nan)
+    cuts = sorted({int(dense["wp_sample"][k]) for k in stops})
+    for j0, j1 in itertools.pairwise(cuts):
+        sel = (sk >= s[j0]) & (sk <= s[j1])
+        idx = np.r_[j0, j0 + 1 + np.flatnonzero(np.diff(s[j0 : j1 + 1]) > 1e-9)]
+        pk[sel] = (
+            CubicSpline(s[idx], X[idx], axis=0)(sk[sel])
+            if len(idx) > 2
+            else X[j0] + ((sk[sel] - s[j0]) / max(s[j1] - s[j0], 1e-9))[:, None] * (X[j1] - X[j0])
+        )
+    assert np.isfinite(pk).all(), "every knot lies between two stops"
     bc = ([(1, 0.0), (2, 0.0)], [(1, 0.0), (2, 0.0)])
     axes = [PPoly.from_spline(make_interp_spline(tk, pk[:, j], k=5, bc_type=bc)) for j in range(3)]
     x = axes[0].x

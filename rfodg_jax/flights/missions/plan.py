@@ -183,7 +183,10 @@ def _plan_file(mc: MissionConfig, region, seed: int, flight_ids):
             if mc.on_terrain_conflict != "fly":
                 tried = f" (no placement without it in {fl['attempt'] + 1} draws)" if fl["attempt"] else ""
                 raise MissionError(conflict["message"] + tried)
-            warnings.append(conflict["message"] + " — flown anyway (mission.on_terrain_conflict=fly): it will crash")
+            warnings.append(
+                conflict["message"] + " — flown anyway (mission.on_terrain_conflict=fly); a flight that touches the "
+                "terrain is recorded as crashed"
+            )
         mean_agl.append(plan["mean_agl_m"])
         min_agl.append(plan["min_agl_m"])
         paths.append(p)
@@ -215,29 +218,26 @@ def _check_holds(mc: MissionConfig, m) -> None:
 
 def _plan_flight(mc: MissionConfig, m, region, geo: dict, hf, seed: int, fid, speed0_mps: float):
     """One flight: its variation drawn (again, with mission.on_terrain_conflict=redraw, until the
-    path clears the terrain), its waypoints, route and path, and its terrain check."""
-    hx, hy = geo["home_xy_m"]
+    path stays inside the DEM and clears the terrain), its waypoints, route and path, and its
+    terrain check."""
     attempts = mc.max_attempts if mc.on_terrain_conflict == "redraw" else 1
     for attempt in range(attempts):
-        var = _flight_variation(mc, seed, fid, attempt)
-        hx_f, hy_f = hx + var["offset_xy_m"][0], hy + var["offset_xy_m"][1]
-        home_ground = float(_h(hf, hx_f, hy_f))
-        plan_home_amsl = m.home_amsl_m if m.home_amsl_m is not None else home_ground
-        amsl_shift = home_ground - plan_home_amsl if mc.relocate else 0.0
-        fl = {
-            **var,
-            "attempt": attempt,
-            "home_xy_m": (hx_f, hy_f),
-            "home_ground_m": home_ground,
-            "amsl_shift_m": amsl_shift,
-        }
-        wp = _flight_waypoints(mc, m.waypoints, geo, fl, hf, speed0_mps)
-        _check_in_dem(mc, m, region, geo, np.asarray(wp["pts"]), fid)
-        wp.update(_flight_route(mc, wp, hf))
+        fl = _flight_frame(mc, m, geo, hf, seed, fid, attempt)
+        wp = _merge_duplicates(_flight_waypoints(mc, m.waypoints, geo, fl, hf, speed0_mps))
         try:
-            p = mpath.build_path(wp["route"], wp["route_waypoint"], wp["holds"], wp["speeds"], mc.limits)
+            _check_in_dem(mc, m, region, geo, np.asarray(wp["pts"]), fid)
+        except MissionError:
+            if attempt + 1 < attempts:
+                continue  # a redraw that left the DEM: draw again
+            raise
+        _check_duration(mc, m, wp, fid)
+        wp.update(_flight_route(mc, wp, hf))
+        # PX4 arrives above a landing point and then descends: the approach is a stop
+        approach = [len(wp["pts"]) - 2] if wp["kinds"][-1] in ("land", "rtl") and len(wp["pts"]) > 2 else []
+        try:
+            p = mpath.build_path(wp["route"], wp["route_waypoint"], wp["holds"], wp["speeds"], mc.limits, approach)
         except ValueError as err:
-            raise MissionError(f"{m.source}: {err}") from None
+            raise MissionError(f"{m.source}: flight {int(fid)}: {err}") from None
         if p["duration_s"] > mc.max_duration_s:
             raise MissionError(
                 f"{m.source}: flight {int(fid)} would last {p['duration_s']:.0f} s, longer than "
@@ -248,6 +248,51 @@ def _plan_flight(mc: MissionConfig, m, region, geo: dict, hf, seed: int, fid, sp
         if conflict is None:
             break
     return p, wp, fl, plan, conflict
+
+
+def _flight_frame(mc: MissionConfig, m, geo: dict, hf, seed: int, fid, attempt: int) -> dict:
+    """The flight's drawn variation and its home (world m, ground m, AMSL shift m)."""
+    hx, hy = geo["home_xy_m"]
+    var = _flight_variation(mc, seed, fid, attempt)
+    hx_f, hy_f = hx + var["offset_xy_m"][0], hy + var["offset_xy_m"][1]
+    home_ground = float(_h(hf, hx_f, hy_f))
+    plan_home_amsl = m.home_amsl_m if m.home_amsl_m is not None else home_ground
+    amsl_shift = home_ground - plan_home_amsl if mc.relocate else 0.0
+    return {**var, "attempt": attempt, "home_xy_m": (hx_f, hy_f), "home_ground_m": home_ground,
+            "amsl_shift_m": amsl_shift}  # fmt: skip
+
+
+def _merge_duplicates(wp: dict) -> dict:
+    """Consecutive waypoints at one point (a land-here after the last waypoint, a return to a home
+    already reached) merge into one: holds add up, the later one's kind and reference stay."""
+    keys = ("pts", "holds", "speeds", "kinds", "refs", "agl_m", "sources")
+    out = {k: [wp[k][0]] for k in keys}
+    for i in range(1, len(wp["pts"])):
+        if np.linalg.norm(np.subtract(wp["pts"][i], out["pts"][-1])) < 0.05:
+            hold = out["holds"][-1] + wp["holds"][i]
+            for k in keys:
+                out[k][-1] = wp[k][i]
+            out["holds"][-1] = hold
+        else:
+            for k in keys:
+                out[k].append(wp[k][i])
+    return out
+
+
+def _check_duration(mc: MissionConfig, m, wp: dict, fid) -> None:
+    """Refuse, before the path is built, a flight whose legs at their speeds and holds would last
+    longer than mission.max_duration_s (or that has nowhere to fly)."""
+    P = np.asarray(wp["pts"], np.float64)
+    if len(P) < 2:
+        raise MissionError(f"{m.source}: flight {int(fid)} has a single waypoint before its landing: nothing to fly")
+    legs = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    est = float(np.sum(legs / np.asarray(wp["speeds"][1:], np.float64)) + np.sum(wp["holds"]))
+    if est > mc.max_duration_s:
+        raise MissionError(
+            f"{m.source}: flight {int(fid)} would last at least {est:.0f} s ({legs.sum():.0f} m at its speeds, "
+            f"holds included), longer than mission.max_duration_s = {mc.max_duration_s:g} s; raise it or shorten "
+            "the mission"
+        )
 
 
 def _flight_route(mc: MissionConfig, wp: dict, hf) -> dict:
@@ -290,13 +335,16 @@ def _terrain_check(mc: MissionConfig, m, p: dict, wp: dict, hf, frame, fid):
     if wp["kinds"][-1] in ("land", "rtl"):
         need[leg == n - 2] = 0.0  # the descent to the ground
     if wp["kinds"][0] == "takeoff":
-        start_agl = float(agl[0])
-        need[leg == 0] = np.minimum(need[leg == 0], start_agl - 0.5)
+        # climbing out from a take-off below the clearance: held to its own height, rising at the climb rate
+        ramp = max(float(agl[0]) - 0.5, 0.0) + mc.max_climb_mps * ts
+        need[leg == 0] = np.minimum(need[leg == 0], ramp[leg == 0])
     short = need - agl
     if short.max() <= 0:
         return plan, None
     i = int(np.flatnonzero(short > 0)[0])  # where the conflict begins
-    w = int(np.argmax(short))  # and how deep it gets
+    after = np.flatnonzero(short[i:] <= 0)
+    end = i + (int(after[0]) if len(after) else len(short) - i)
+    w = i + int(np.argmax(short[i:end]))  # and how deep it gets before it clears again
     k = int(leg[i])
     lon, lat = frame.to_wgs84(q[i, 0], q[i, 1])
     src = wp["sources"]
@@ -316,7 +364,7 @@ def _mission_geometry(mc: MissionConfig, m, hf, frame) -> dict:
     """The mission's home, its waypoints' lat/lon and their metres east/north of home, and the DEM's bounds (m)."""
     wps = m.waypoints
     # Home: the plan's, else the first waypoint with a position.
-    first = next(w for w in wps if not math.isnan(w.lat_deg))
+    first = next((w for w in wps if not math.isnan(w.lat_deg)), None)  # read_mission: this or a home exists
     home_lat = m.home_lat_deg if m.home_lat_deg is not None else first.lat_deg
     home_lon = m.home_lon_deg if m.home_lon_deg is not None else first.lon_deg
     lat = np.array([home_lat if (math.isnan(w.lat_deg) and w.kind == "takeoff") else w.lat_deg for w in wps])
@@ -387,9 +435,11 @@ def _flight_waypoints(mc: MissionConfig, wps, geo: dict, fl: dict, hf, speed0_mp
         pz += dalt
         ref = w.alt_ref if w.kind != "rtl" else RELATIVE
         if w.kind in ("land", "rtl"):
+            if not pts and w.kind == "land" and math.isnan(e[i]):
+                raise MissionError(f"{w.source}: a land here (no position) as the first item: nowhere to land")
             if pts:  # fly there at the current height (rtl: at its return height), then descend
                 pts.append((px, py, pts[-1][2] if w.kind == "land" else pz))
-                holds.append(0.0), speeds.append(cur_speed * scale), sources.append(w.source)
+                holds.append(0.0), speeds.append(cur_speed * scale), sources.append(f"{w.source} (above it)")
                 kinds.append("waypoint" if w.kind == "land" else "rtl"), refs.append(RELATIVE), agl.append(math.nan)
             pz = float(_h(hf, px, py)) + mc.land_agl_m
         pts.append((px, py, pz))
@@ -415,12 +465,11 @@ def _flight_waypoints(mc: MissionConfig, wps, geo: dict, fl: dict, hf, speed0_mp
 def _check_in_dem(mc: MissionConfig, m, region, geo: dict, P, fid) -> None:
     """Refuse a flight whose waypoints leave the loaded DEM (less the margin, m), naming both extents."""
     x0, y0, x1, y1 = geo["bounds_m"]
-    lon, lat = geo["lon"], geo["lat"]
     frame = region.frame
     pad = mc.margin_m
     out = (P[:, 0] < x0 + pad) | (P[:, 0] > x1 - pad) | (P[:, 1] < y0 + pad) | (P[:, 1] > y1 - pad)
     if out.any():
-        lon_m, lat_m = frame.to_wgs84(P[:, 0], P[:, 1]) if mc.relocate else (lon, lat)
+        lon_m, lat_m = frame.to_wgs84(P[:, 0], P[:, 1])  # where this flight's waypoints are (shifted, turned)
         rb = region.bounds_wgs84()
         raise MissionError(
             f"{m.source}: flight {int(fid)} leaves the loaded DEM ({int(out.sum())} of {len(P)} waypoints outside, "

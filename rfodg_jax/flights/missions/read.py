@@ -143,6 +143,8 @@ def read_plan(p: Path, loiter_unlimited_s: float = 30.0) -> Mission:
     if home[0] is not None:
         _check_position(home[0], home[1], f"{p.name} plannedHomePosition")
     speed = _num(mis.get("hoverSpeed"), p.name, "hoverSpeed") or _num(mis.get("cruiseSpeed"), p.name, "cruiseSpeed")
+    if speed is not None and speed <= 0:
+        raise MissionError(f"{p.name}: hoverSpeed / cruiseSpeed is {speed:g} m/s; a speed must be > 0")
     m = Mission(str(p), [], home[0], home[1], home[2], speed)
     state = {"speed": None}
     items = mis.get("items", [])
@@ -232,7 +234,7 @@ def _plan_item(m: Mission, item, where, state, loiter_unlimited_s):
             lon,
             alt,
             ref,
-            max(hold, 0.0),
+            hold,
             state["speed"],
             "loiter" if cmd in (LOITER_TIME, LOITER_UNLIM, LOITER_TURNS) else kind,
             where,
@@ -319,5 +321,7 @@ def read_csv(p: Path) -> Mission:
         lat, lon = _num(r[klat], where, "lat"), _num(r[klon], where, "lon")
         _check_position(lat, lon, where)
         spd = _num(r[kspd], where, "speed") if kspd and r.get(kspd) else None
+        if spd is not None and spd <= 0:
+            raise MissionError(f"{where}: speed is {spd:g} m/s; a speed must be > 0")
         m.waypoints.append(Waypoint(lat, lon, _num(r[kalt], where, "alt"), ref, speed_mps=spd, source=where))
     return m
