@@ -38,3 +38,21 @@ def read_number(c, name: str, default, where: str, positive: bool = True) -> flo
     if not (math.isfinite(x) and (x > 0 if positive else x >= 0)):
         raise ConfigError(f"{where}.{name} must be {'>' if positive else '≥'} 0, got {v!r}")
     return x
+
+
+def positive_int(v, name: str) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+    return v
+
+
+def positive_float(v, name: str, allow_none: bool = False) -> float | None:
+    if v is None and allow_none:
+        return None
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a number, got {v!r}") from None
+    if not (math.isfinite(f) and f > 0):
+        raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+    return f

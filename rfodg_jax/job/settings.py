@@ -13,7 +13,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from rfodg_jax.core.config import read_range
+from rfodg_jax.core.config import positive_float, positive_int, read_range
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.flights import placement
 from rfodg_jax.flights.missions.plan import MissionConfig
@@ -135,26 +135,8 @@ class Settings:
         )
 
 
-def positive_int(v, name: str) -> int:
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ConfigError(f"{name} must be a positive integer, got {v!r}")
-    return v
-
-
 def _optional_positive_int(v, name: str) -> int | None:
     return None if v is None else positive_int(v, name)
-
-
-def positive_float(v, name: str, allow_none: bool = False) -> float | None:
-    if v is None and allow_none:
-        return None
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a number, got {v!r}") from None
-    if not (math.isfinite(f) and f > 0):
-        raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
-    return f
 
 
 def _seed(seed) -> int:

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 from pyproj import Transformer
 
-from rfodg_jax.core.config import read_number, read_range
+from rfodg_jax.core.config import positive_int, read_number, read_range
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.flights.missions import path as mpath
@@ -117,7 +117,7 @@ class MissionConfig:
             terrain_smoothing_m=pos("terrain_smoothing_m"),
             terrain_clearance_m=pos("terrain_clearance_m", True),
             on_terrain_conflict=_conflict_mode(c.get("on_terrain_conflict", cls.on_terrain_conflict)),
-            max_attempts=_positive_int(c.get("max_attempts", cls.max_attempts), "mission.max_attempts"),
+            max_attempts=positive_int(c.get("max_attempts", cls.max_attempts), "mission.max_attempts"),
             max_duration_s=pos("max_duration_s"),
         )
 
@@ -129,12 +129,6 @@ def _conflict_mode(v) -> str:
     if v not in CONFLICT_MODES:
         raise ConfigError(f"mission.on_terrain_conflict must be one of {', '.join(CONFLICT_MODES)}, got {v!r}")
     return str(v)
-
-
-def _positive_int(v, name: str) -> int:
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ConfigError(f"{name} must be a positive integer, got {v!r}")
-    return v
 
 
 def _h(hf, x, y):
