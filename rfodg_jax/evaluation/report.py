@@ -166,7 +166,6 @@ def _alignment_section(shown: list, more: str) -> list[str]:
         f"## Trajectory alignment{more}",
         "",
         "Cross-track: distance from the true track to the planned path at any time; tracking: distance to the "
-        ""
         "reference at the same time.",
         "",
         "| flight | path length (km) | cross-track RMS (m) | cross-track max (m) | tracking RMS (m) | tracking max (m) "

@@ -62,16 +62,7 @@ class MissionConfig:
     @property
     def limits(self) -> mpath.PathLimits:
         """The path model's parameters."""
-        return mpath.PathLimits(
-            acceptance_radius_m=self.acceptance_radius_m,
-            max_speed_mps=self.max_speed_mps,
-            max_accel_mps2=self.max_accel_mps2,
-            max_jerk_mps3=self.max_jerk_mps3,
-            max_climb_mps=self.max_climb_mps,
-            max_descent_mps=self.max_descent_mps,
-            stop_s=self.stop_s,
-            terrain_smoothing_m=self.terrain_smoothing_m,
-        )
+        return mpath.PathLimits(**{f.name: getattr(self, f.name) for f in dataclasses.fields(mpath.PathLimits)})
 
     @classmethod
     def from_cfg(cls, c) -> MissionConfig:
