@@ -68,6 +68,23 @@ def hills(h, w, base=800.0, amp=120.0, seed=0):
     return z.astype(np.float32)
 
 
+def rough_terrain(h, w, res_m, relief_m=400.0, beta=2.2, seed=0):
+    """Realistic rough terrain (H, W) float32 m: a fractal (power-law spectrum ~ f^-beta, as DEMs of
+    real relief have, beta ≈ 2–2.5) scaled to ``relief_m`` peak to peak, plus an escarpment, so slopes
+    reach tens of degrees at ``res_m`` pixels."""
+    rng = np.random.default_rng(seed)
+    fy, fx = np.fft.fftfreq(h)[:, None], np.fft.rfftfreq(w)[None, :]
+    f = np.hypot(fx, fy)
+    f[0, 0] = 1.0
+    spec = (rng.normal(size=f.shape) + 1j * rng.normal(size=f.shape)) * f ** (-beta / 2 - 0.5)
+    spec[0, 0] = 0.0
+    z = np.fft.irfft2(spec, s=(h, w))
+    z = (z - z.min()) / np.ptp(z) * relief_m
+    xx = np.arange(w)[None, :] * res_m
+    z = z + 0.5 * relief_m / (1 + np.exp(-(xx - xx.mean()) / (8 * res_m)))  # an escarpment
+    return (700.0 + z).astype(np.float32)
+
+
 @pytest.fixture(scope="session")
 def default_region():
     """(dem path, ortho path) of the embedded default region, generated once per session."""
@@ -138,6 +155,9 @@ TINY = [
     # suite's largest). The estimator in the job: tests/test_estimator.py, the Taif CLI test, the wheel.
     "estimator.enabled=false",
     "controller.feedback=truth",
+    # the nominal vehicle: per-flight hardware costs compile time in every job; the frame dataset
+    # (FRAMES) and tests/test_variability.py fly it
+    "vehicle.variability.enabled=false",
 ]
 # ... with frames, depth (at 2 mm, so the default heights fit 16 bits) and two appearance variations.
 FRAMES = [
@@ -146,6 +166,7 @@ FRAMES = [
     "render.depth_scale_m=0.002",
     "render.appearance.sun.enabled=true",
     "render.appearance.noise.enabled=true",
+    "vehicle.variability.enabled=true",
 ]
 
 

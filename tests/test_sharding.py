@@ -17,6 +17,10 @@ JOB = [
     "output.flights_per_shard=2",
     "output.progress=false",
     "render.appearance.noise.enabled=true",
+    # the partitioning is under test: no onboard filter (the suite's largest compile), nominal vehicle
+    "estimator.enabled=false",
+    "controller.feedback=truth",
+    "vehicle.variability.enabled=false",
 ]
 
 

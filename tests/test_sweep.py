@@ -14,7 +14,16 @@ from conftest import REPO
 pytest.importorskip("hydra_plugins.hydra_joblib_launcher", reason="hydra-joblib-launcher is in the dev extras")
 pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="hydra-submitit-launcher is in the dev extras")
 
-JOB = ["trajectory.num_flights=2", "trajectory.duration_s=1", "render.enabled=false", "output.progress=false"]
+# cheap jobs: the sweep machinery is under test, not the vehicle (no filter, the nominal vehicle)
+JOB = [
+    "trajectory.num_flights=2",
+    "trajectory.duration_s=1",
+    "render.enabled=false",
+    "output.progress=false",
+    "estimator.enabled=false",
+    "controller.feedback=truth",
+    "vehicle.variability.enabled=false",
+]
 
 
 def sweep(tmp_path, *args):

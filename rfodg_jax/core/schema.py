@@ -36,13 +36,41 @@ def _node(cls, **kw) -> Any:
 
 
 @dataclass
-class TerrainConf:
-    """``terrain``: the DEM and orthophoto. ``dem: null`` uses the embedded default region (a synthetic
-    stand-in for the paper's Taif region, generated and cached on first use)."""
+class OrthoStretchConf:
+    """``terrain.ortho_stretch``: how the orthophoto's samples become 8-bit display values, computed once
+    over the region (rfodg_jax/terrain/imagery.py; docs/terrain.md):
+    v = clip(gain·(x − lo)/(hi − lo), 0, 1)^(1/gamma), shown as round(255·v)."""
 
-    dem: str | None = None  # any single-band elevation GeoTIFF (DEM/DSM/DTM, any CRS)
-    ortho: str | None = None  # RGB(A) GeoTIFF, any CRS; null: shaded relief derived from the DEM
-    resolution_m: float | None = None  # world-grid pixel size; null: the source DEM's finer pixel size in metres
+    # auto: none for an 8-bit RGB(A) photo (already display range), percentile for anything else
+    # (uint16 / float, or picked bands of a multispectral scene); percentile; minmax (fixed min/max); none
+    method: str = "auto"
+    percentiles: Any = _list(2.0, 98.0)  # [low, high] per band over the region's valid pixels (percentile)
+    min: Any = None  # minmax: the value shown black, one number or one per band
+    max: Any = None  # minmax: the value shown white, one number or one per band
+    gain: float = 1.0
+    gamma: float = 1.0  # > 1 brightens the mid-tones
+    per_band: bool = True  # percentile: each band its own [lo, hi] (false: one range over all three bands)
+
+
+@dataclass
+class TerrainConf:
+    """``terrain``: the DEM, an optional DSM and the orthophoto. ``dem: null`` uses the embedded default
+    region (a synthetic stand-in for the paper's Taif region, generated and cached on first use)."""
+
+    dem: str | None = None  # any single-band elevation GeoTIFF (bare-earth DTM when a DSM is given), any CRS
+    # optional surface model (buildings, trees): the camera, LiDAR, contact, placement and clearance see it;
+    # terrain_elevation stays the DEM and surface_elevation holds the DSM
+    dsm: str | None = None
+    # GeoTIFF / VRT, or a list of them (a mosaic: later files on top where they overlap), any CRS;
+    # null: shaded relief derived from the DEM
+    ortho: Any = None
+    # the (R, G, B) bands, 1-based, e.g. [3, 2, 1] Landsat 7, [4, 3, 2] Sentinel-2; null: 1, 2, 3 (grey: 1, 1, 1)
+    ortho_bands: Any = None
+    ortho_stretch: OrthoStretchConf = field(default_factory=OrthoStretchConf)
+    resolution_m: float | None = None  # world-grid pixel size; null: from the source DEM (docs/terrain.md)
+    # world-grid nodes per source pixel along each axis where the DEM must be resampled (geographic or
+    # non-transverse-Mercator DEMs); a UTM / transverse-Mercator DEM keeps its own grid
+    oversample: int = 4
     ortho_resolution_m: float = 1.0  # orthophoto pixel size in the world frame (rounded to nest in the DEM grid)
     relief_resolution_m: float | None = None  # shaded-relief pixel size when there is no orthophoto; null: the DEM's
     cache_dir: str | None = None  # default region cache; null: $RFODG_CACHE_DIR or ~/.cache/rfodg_jax
@@ -443,6 +471,9 @@ class RenderConf:
     vmap_frames: int | None = None  # frames rendered side by side; null: 1 on CPU (cache-friendly), all on GPU
     png_workers: int = 0  # PNG encoder threads; 0: one per CPU core
     png_compression: int = 1  # OpenCV PNG compression 0-9 (lossless at every level; 1 is fast)
+    # texture filtering by each pixel's ground footprint: trilinear (mip-mapped, alias-free at any altitude)
+    # or bilinear (one bilinear sample of the full-resolution orthophoto per pixel)
+    texture_filter: str = "trilinear"
     appearance: AppearanceConf = field(default_factory=AppearanceConf)
 
 

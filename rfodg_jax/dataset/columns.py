@@ -101,9 +101,16 @@ _OURS = [
     Column(
         "terrain_elevation",
         F32,
-        "DEM height under the vehicle, m AMSL (bilinear; MuJoCo's triangles with terrain contact)",
+        "DEM height under the vehicle, m AMSL (bilinear; MuJoCo's triangles with terrain contact); "
+        "with a DSM, the bare-earth DEM (bilinear) under it",
         "terrain_m",
         required=True,
+    ),
+    Column(
+        "surface_elevation",
+        F32,
+        "DSM height under the vehicle, m AMSL: the surface the LiDAR, camera and contact see "
+        "(only with terrain.dsm)",
     ),
     *_vec(_xyz("gt_angular_vel_"), F32, "omega_radps", ("ground-truth angular velocity, body frame (FLU), rad/s",)),
     *_vec(

@@ -52,8 +52,19 @@ def lidar_rows(a: dict) -> np.ndarray:
     return rows[~a["crashed"][rows].astype(bool)]
 
 
-def profiles(a: dict, manifest: dict, world_frame, dem_path, dem_in_world: bool = False) -> dict:
-    """Both profiles of one flight (NumPy columns ``a``) against the DEM at ``dem_path``.
+def _sample(path, in_world: bool, world_frame, x, y, lon=None, lat=None) -> np.ndarray:
+    """A raster at world points (x, y): by world coordinates for a world-frame raster, else by WGS84
+    (``lon``/``lat`` where the caller has them as columns, else converted from x, y)."""
+    if in_world:
+        return sample_bilinear(path, x, y)
+    if lon is None:
+        lon, lat = world_frame.to_wgs84(x, y)
+    return sample_bilinear(path, lon, lat, crs="EPSG:4326")
+
+
+def profiles(a: dict, manifest: dict, world_frame, dem_path, dem_in_world: bool = False, dsm=None) -> dict:
+    """Both profiles of one flight (NumPy columns ``a``) against the DEM at ``dem_path``, and, with
+    ``dsm`` = (path, in_world), against the DSM the LiDAR saw.
 
     ``world_frame`` is a :class:`rfodg_jax.terrain.world_frame.WorldFrame` (world x, y → WGS84 for the measured
     terrain point). The DEM is sampled by WGS84 position (any source CRS), or, with
@@ -68,28 +79,37 @@ def profiles(a: dict, manifest: dict, world_frame, dem_path, dem_in_world: bool 
     # the barometric altitude in place of the true one, the lever arm and the beam as flown
     z_meas = a["AMSL"][rows] + (origin[:, 2] - a["tz"][rows]) + r * beam_w[:, 2]
     n = len(rows)
-    if dem_in_world:
-        dem = sample_bilinear(dem_path, np.r_[x, a["tx"][rows]], np.r_[y, a["ty"][rows]])
-    else:
-        lon, lat = world_frame.to_wgs84(x, y)
-        dem = sample_bilinear(
-            dem_path, np.r_[lon, a["gt_longitude"][rows]], np.r_[lat, a["gt_latitude"][rows]], crs="EPSG:4326"
+    lon, lat = world_frame.to_wgs84(x, y)
+
+    def both(path, in_world):  # (at the beam's terrain point, under the vehicle)
+        v = _sample(
+            path,
+            in_world,
+            world_frame,
+            np.r_[x, a["tx"][rows]],
+            np.r_[y, a["ty"][rows]],
+            *((None, None) if in_world else (np.r_[lon, a["gt_longitude"][rows]], np.r_[lat, a["gt_latitude"][rows]])),
         )
-    dem_hit, dem_under = dem[:n], dem[n:]
-    dem_hit = np.where(hit, dem_hit, np.nan)
+        return np.where(hit, v[:n], np.nan), v[n:]
+
+    dem_hit, dem_under = both(dem_path, dem_in_world)
     track = np.stack([a["tx"][rows], a["ty"][rows]], axis=1).astype(np.float64)
     dist_km = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(track, axis=0), axis=1))] / 1000.0
-    truth = a["terrain_elevation"][rows].astype(np.float64)
-    return {
+    out = {
         "t_s": a["timestamp"][rows],
         "distance_km": dist_km,
         "measured_m": np.where(hit, z_meas, np.nan),
         "dem_at_hit_m": dem_hit,
-        "truth_m": truth,
+        "truth_m": a["terrain_elevation"][rows].astype(np.float64),
         "dem_under_m": dem_under,
         "returns": int(hit.sum()),
         "samples": len(rows),
     }
+    if dsm is not None:
+        out["dsm_at_hit_m"], out["dsm_under_m"] = both(*dsm)
+        if "surface_elevation" in a:
+            out["surface_truth_m"] = a["surface_elevation"][rows].astype(np.float64)
+    return out
 
 
 def flight_metrics(p: dict) -> dict:
@@ -105,4 +125,16 @@ def flight_metrics(p: dict) -> dict:
         "measured": error_stats(p["measured_m"], p["dem_at_hit_m"]),
         "truth": error_stats(p["truth_m"], p["dem_under_m"]),
         "dem_samples_off_raster": int(np.sum(~np.isfinite(dem))),
+        # with a DSM: the LiDAR sees the surface, so the measured profile is scored against it as
+        # well as against the bare earth, and surface_elevation against the source DSM
+        **(
+            {
+                "measured_vs_dsm": error_stats(p["measured_m"], p["dsm_at_hit_m"]),
+                "surface_truth": error_stats(p["surface_truth_m"], p["dsm_under_m"])
+                if "surface_truth_m" in p
+                else None,
+            }
+            if "dsm_at_hit_m" in p
+            else {}
+        ),
     }

@@ -34,6 +34,13 @@ def summary_table(m: dict) -> list[str]:
         f"| elevation RMSE, gt_amsl − AGL vs DEM (terrain pipeline alone) | "
         f"{_rng(agg['elevation_truth_rmse_m'])} m | – |",
     ]
+    if "elevation_measured_vs_dsm_rmse_m" in agg:  # a DSM: the LiDAR saw the surface, not the bare earth
+        L += [
+            f"| elevation RMSE, AMSL − LiDAR vs DSM, per flight | "
+            f"{_rng(agg['elevation_measured_vs_dsm_rmse_m'])} m | – |",
+            f"| elevation RMSE, surface_elevation vs DSM (terrain pipeline alone) | "
+            f"{_rng(agg['elevation_surface_truth_rmse_m'])} m | – |",
+        ]
     if i2m:
         L += [
             f"| image-to-map precision, SIFT inliers / matches (Table 6) | {_f((i2m['precision'] or {}).get('mean'))} "

@@ -50,6 +50,18 @@ def _dem_for(ds: Dataset, cfg: EvalConfig):
     )
 
 
+def _dsm_for(ds: Dataset):
+    """(path, in the world frame) of the DSM to score against, or None without one: the source DSM
+    where it is on this machine, else the dataset's region/dsm.tif."""
+    reg = ds.manifest["region"]
+    if not reg.get("dsm"):
+        return None
+    src = reg.get("source_dsm")
+    if src and Path(src).is_file():
+        return Path(src), False
+    return ds.root / reg["dsm"], True
+
+
 def _frame_rows(a, k: int) -> np.ndarray:
     img = a.get("image_name")
     if img is None or k == 0:
@@ -137,13 +149,15 @@ def _open_evaluation(root, cfg: EvalConfig) -> dict:
     (out / "kml").mkdir(parents=True, exist_ok=True)
     for stale in ("metrics.json", "report.md"):  # written last: their presence means a finished evaluation
         (out / stale).unlink(missing_ok=True)
-    wf = man["world_frame"]
-    frame = WorldFrame(origin_lat=float(wf["origin_lat"]), origin_lon=float(wf["origin_lon"]))
-    dem_tif = ds.root / man["region"]["dem"]
-    if not dem_tif.is_file():
-        raise DatasetError(f"{ds.root}: the region DEM {dem_tif} is missing")
-    hf = world_heightfield(dem_tif)
+    frame = WorldFrame.from_dict(man["world_frame"])
+    # what the LiDAR and camera saw: the DSM where the dataset has one, else the DEM
+    surface = man["region"].get("dsm") or man["region"]["dem"]
+    surface_tif = ds.root / surface
+    if not surface_tif.is_file():
+        raise DatasetError(f"{ds.root}: the region surface {surface_tif} is missing")
+    hf = world_heightfield(surface_tif)
     dem_path, dem_in_world, dem_note = _dem_for(ds, cfg)
+    dsm = _dsm_for(ds)
     cam = man["sensors"].get("camera", {})
     sift_on = cfg.sift_frames_per_flight > 0 and bool(cam.get("frames_rendered"))
     ortho = None
@@ -161,6 +175,7 @@ def _open_evaluation(root, cfg: EvalConfig) -> dict:
         "dem_path": dem_path,
         "dem_in_world": dem_in_world,
         "dem_note": dem_note,
+        "dsm": dsm,
         "sift_on": sift_on,
         "ortho": ortho,
     }
@@ -227,7 +242,7 @@ def _evaluate_flight(ctx: dict, cfg: EvalConfig, pool, fid: int, a: dict, rec: d
         ctx["out"] / "kml" / kml_name(fid),
     )
     try:
-        prof = elevation.profiles(a, man, frame, ctx["dem_path"], ctx["dem_in_world"])
+        prof = elevation.profiles(a, man, frame, ctx["dem_path"], ctx["dem_in_world"], ctx["dsm"])
     except RasterError as e:
         raise DatasetError(str(e)) from None
     el = elevation.flight_metrics(prof)
@@ -293,6 +308,18 @@ def _metrics(ctx: dict, cfg: EvalConfig, flights: list, checks: list, failed: li
             "elevation_measured_mae_m": _agg([f["elevation"]["measured"]["mae_m"] for f in flights]),
             "elevation_measured_mape_pct": _agg([f["elevation"]["measured"]["mape_pct"] for f in flights]),
             "elevation_truth_rmse_m": _agg([f["elevation"]["truth"]["rmse_m"] for f in flights]),
+            **(
+                {
+                    "elevation_measured_vs_dsm_rmse_m": _agg(
+                        [f["elevation"]["measured_vs_dsm"]["rmse_m"] for f in flights]
+                    ),
+                    "elevation_surface_truth_rmse_m": _agg(
+                        [(f["elevation"]["surface_truth"] or {}).get("rmse_m") for f in flights]
+                    ),
+                }
+                if ctx["dsm"] is not None
+                else {}
+            ),
             "image_to_map": {
                 "frames": len(all_regs),
                 "registered": len(ok),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.dataset import columns as cols
 from rfodg_jax.dataset.shards import write_shard
 from rfodg_jax.dataset.spool import BatchSpool
@@ -91,7 +92,11 @@ def _flight_rows(spool: BatchSpool, i: int, n: int, flight_id: int, s, rows_with
 
 
 def _host_columns(columns: dict, region) -> dict:
-    """Add the WGS84 columns (pyproj, float64) and drop GPS in world metres."""
+    """Add the WGS84 columns (pyproj, float64), drop GPS in world metres, and, with a DSM, split the
+    device's surface height into ``surface_elevation`` and the DEM's ``terrain_elevation``."""
+    if region.dsm_m is not None:
+        columns["surface_elevation"] = columns["terrain_elevation"]
+        columns["terrain_elevation"] = dem_elevation(region, columns["tx"], columns["ty"])
     lon, lat = region.frame.to_wgs84(columns["tx"], columns["ty"])
     columns["gt_latitude"], columns["gt_longitude"] = lat, lon
     columns["gt_amsl"] = columns["tz"]
@@ -100,3 +105,9 @@ def _host_columns(columns: dict, region) -> dict:
     glon, glat = region.frame.to_wgs84(np.where(ok, gx, 0.0), np.where(ok, gy, 0.0))
     columns["longitude"], columns["latitude"] = np.where(ok, glon, np.nan), np.where(ok, glat, np.nan)
     return columns
+
+
+def dem_elevation(region, x_m, y_m) -> np.ndarray:
+    """The DEM's (bilinear) height at world points, float32 — the same query the device makes, on the
+    DEM's grid instead of the surface's."""
+    return np.asarray(height_at(region.dem_heightfield(), np.asarray(x_m, np.float32), np.asarray(y_m, np.float32)))

@@ -87,8 +87,8 @@ def build_manifest(
 
 
 def region_record(region: terrain.Region) -> dict:
-    """The manifest's ``region``: the files written, bounds, resolutions and sources."""
-    return {
+    """The manifest's ``region``: the files written, bounds, resolutions, sources and how they were read."""
+    rec = {
         **terrain.REGION_FILES,
         "overview": "region/overview.png",
         "bounds_world": list(region.grid.bounds_m),
@@ -102,7 +102,20 @@ def region_record(region: terrain.Region) -> dict:
         "ortho_is_shaded_relief": region.source_ortho is None,
         "ortho_coverage": region.ortho_coverage,
         "nodata_filled": region.nodata_filled,
+        "resampling": region.resampling,
+        # what the vehicle, LiDAR and camera see; terrain_elevation is always the DEM
+        "surface": "dsm" if region.dsm_m is not None else "dem",
     }
+    if region.ortho_record is not None:
+        rec["ortho_source"] = region.ortho_record
+    if region.dsm_m is not None:
+        rec.update(
+            dsm=terrain.DSM_FILE,
+            source_dsm=region.source_dsm,
+            dsm_nodata_filled=region.dsm_nodata_filled,
+            surface_elevation_range_m=[float(region.dsm_m.min()), float(region.dsm_m.max())],
+        )
+    return rec
 
 
 def physics_record(s: Settings) -> dict:
@@ -126,7 +139,7 @@ def physics_record(s: Settings) -> dict:
 
 
 def hf_surface(s: Settings) -> str:
-    """The terrain surface every query (crash check, LiDAR, camera, terrain_elevation) uses."""
+    """The terrain surface every query (crash check, LiDAR, camera; terrain_elevation without a DSM) uses."""
     return "triangles (MuJoCo's heightfield triangulation)" if s.terrain_contact else "bilinear"
 
 

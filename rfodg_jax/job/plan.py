@@ -24,7 +24,7 @@ log = logging.getLogger("rfodg_jax")
 
 
 def load_terrain(src: TerrainSource) -> terrain.Region:
-    """The job's region: the user's DEM (and orthophoto), or the embedded default region."""
+    """The job's region: the user's DEM (DSM, orthophoto), or the embedded default region."""
     dem, ortho = src.dem, src.ortho
     if dem is None:
         dem, ortho = default_region.ensure_default_region(src.cache_dir)
@@ -34,6 +34,8 @@ def load_terrain(src: TerrainSource) -> terrain.Region:
         resolution_m=src.resolution_m,
         ortho_resolution_m=src.ortho_resolution_m,
         relief_resolution_m=src.relief_resolution_m,
+        dsm_path=src.dsm,
+        oversample=src.oversample,
     )
 
 
@@ -83,8 +85,11 @@ def plan_job(s: Settings) -> JobPlan:
         hf = with_surface(hf, "triangles")
     g = region.grid
     log.info(
-        "terrain: %s → world grid %d × %d px at %.1f m (%.0f × %.0f m), %.0f-%.0f m AMSL, %d nodata filled; ortho %s",
+        "terrain: %s%s → world grid (%s) %d × %d px at %.2f m (%.0f × %.0f m), %.0f-%.0f m AMSL, %d nodata filled; "
+        "ortho %s",
         region.source_dem,
+        f" + DSM {region.source_dsm}" if region.source_dsm else "",
+        region.frame.kind.replace("_", " "),
         g.nx,
         g.ny,
         g.res_m,

@@ -27,30 +27,43 @@ from rfodg_jax.physics.variability import VariabilityConfig
 from rfodg_jax.physics.wind import WindConfig
 from rfodg_jax.render import raymarch
 from rfodg_jax.sensors import suite
+from rfodg_jax.terrain.imagery import OrthoSource
 
 
 @dataclasses.dataclass(frozen=True)
 class TerrainSource:
-    """Where the terrain comes from (the ``terrain`` group): a DEM and orthophoto, or the default region."""
+    """Where the terrain comes from (the ``terrain`` group): a DEM, optional DSM and orthophoto, or the
+    default region."""
 
     dem: str | None  # None: the embedded default region
-    ortho: str | None  # None: shaded relief of the DEM
+    ortho: OrthoSource | None  # None: shaded relief of the surface
     resolution_m: float | None
     ortho_resolution_m: float
     relief_resolution_m: float | None
     cache_dir: str | None
+    dsm: str | None = None
+    oversample: int = 4
 
     @classmethod
     def from_cfg(cls, tc) -> TerrainSource:
         if tc.dem is None and tc.ortho is not None:
             raise ConfigError("terrain.ortho is set but terrain.dem is not; give the DEM the orthophoto belongs to")
+        if tc.dem is None and tc.get("dsm") is not None:
+            raise ConfigError("terrain.dsm is set but terrain.dem is not; give the bare-earth DEM the DSM stands on")
+        oversample = tc.get("oversample", 4)
+        if isinstance(oversample, bool) or not isinstance(oversample, int) or oversample < 1:
+            raise ConfigError(f"terrain.oversample must be an integer >= 1, got {oversample!r}")
+        if tc.resolution_m is not None and not (math.isfinite(float(tc.resolution_m)) and float(tc.resolution_m) > 0):
+            raise ConfigError(f"terrain.resolution_m must be a positive number or null, got {tc.resolution_m!r}")
         return cls(
             dem=tc.dem,
-            ortho=tc.ortho,
+            ortho=OrthoSource.from_cfg(tc),
             resolution_m=tc.resolution_m,
             ortho_resolution_m=float(tc.ortho_resolution_m),
             relief_resolution_m=tc.relief_resolution_m,
             cache_dir=tc.cache_dir,
+            dsm=tc.get("dsm"),
+            oversample=int(oversample),
         )
 
 

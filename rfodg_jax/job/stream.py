@@ -11,6 +11,7 @@ seeds, physics, sensors and renderer. The rows match the written shards bit for 
 batch size. The chunk k+1 is dispatched before chunk k is yielded, so the device keeps working
 while the consumer uses a chunk. Columns carry the dataset's names where they exist on the device:
 GPS is still world metres (``gps_x``, ``gps_y``); latitude and longitude need pyproj on the host.
+With a DSM, ``surface_elevation`` and ``terrain_elevation`` are split as in the shards.
 Sensor samples are their indices ``*_k`` (stamp = k / rate_hz).
 """
 
@@ -24,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfodg_jax.core import sharding
+from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.dataset.columns import rows_to_columns
 from rfodg_jax.flights import placement
 from rfodg_jax.job.batches import batch_chunks, batch_slice, batches, physics_of
@@ -55,6 +57,7 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
     mesh = sharding.flight_mesh() if s.shard else None
     model, hf, cp = sharding.replicate((model, job.hf, cp), mesh)
     keys_all = placement.flight_keys(s.seed, job.ids)
+    dem_hf = sharding.replicate(job.region.dem_heightfield(), mesh) if job.region.dsm_m is not None else None
     render = s.rendering if frames is None else (frames and s.rendering)
     if render:
         scene, cam = sharding.replicate(
@@ -73,6 +76,9 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
         T = int(job.n_rows[b0:b1].max())
         for r0, n, rows, _ in batch_chunks(s, model, hf, cp, job.trajs, keys_all, b0, b1, B_dev, T, mesh):
             cols = {c: v[:n] for c, v in rows_to_columns(rows, to_host=False).items()}
+            if dem_hf is not None:  # as the shards hold them: the DSM under the vehicle, and the DEM
+                cols["surface_elevation"] = cols["terrain_elevation"]
+                cols["terrain_elevation"] = height_at(dem_hf, cols["tx"], cols["ty"])
             f_rows = frame_rows(s.sensors.camera, r0 + n, row0=r0) if render else np.zeros(0, np.int64)
             rgb = depth = None
             if len(f_rows):

@@ -29,7 +29,7 @@ from rasterio.transform import from_origin
 
 from rfodg_jax.terrain.relief import hillshade
 
-VERSION = 1  # bump when the generated content changes: a new cache folder is used
+VERSION = 2  # bump when the generated content changes: a new cache folder is used
 WIDTH, HEIGHT = 415, 155
 LON0, LAT0 = 40.1671, 21.3076
 PIXEL_DEG = 0.000277778

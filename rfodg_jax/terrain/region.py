@@ -1,12 +1,16 @@
-"""Loading terrain: GeoTIFF DEM and orthophoto (any CRS, via rasterio) → the world frame.
+"""Loading terrain: GeoTIFF DEM, optional DSM and orthophoto (any CRS, via rasterio) → the world frame.
 
-The source DEM decides the world frame (a local transverse Mercator centred on its footprint, see
-:mod:`rfodg_jax.terrain.world_frame`) and a north-up world grid: the largest axis-aligned rectangle of square
-pixels that lies inside the DEM's footprint, so no world pixel needs data from outside the source.
-Nodata holes are filled in the source grid (rasterio.fill, inverse-distance) before resampling
-(rasterio.warp, bilinear), and counted. The orthophoto is resampled onto a grid that nests exactly
-inside the DEM grid (an integer number of ortho pixels per DEM pixel); absent one, a shaded-relief
-texture is derived from the DEM (:mod:`rfodg_jax.terrain.relief`).
+The source DEM decides the world frame (:mod:`rfodg_jax.terrain.world_frame`) and a north-up world
+grid. A DEM in a transverse-Mercator CRS (UTM included) with square pixels keeps its own grid: its
+CRS, origin moved to the region centre, is the world frame, and no height is resampled. Any other
+DEM (geographic, or another projection) gets a local transverse Mercator and the largest
+axis-aligned rectangle of square pixels inside its footprint, oversampled (``terrain.oversample``)
+so that bilinear heights on the world grid follow the source's own bilinear surface; each node is
+taken to the source CRS by PROJ exactly and interpolated there. Nodata holes are filled in the
+source grid (rasterio.fill, inverse-distance) first, and counted. A DSM is resampled onto the DEM's
+grid the same way. The orthophoto (:mod:`rfodg_jax.terrain.imagery`) is resampled onto a grid that
+nests exactly inside the DEM grid (an integer number of ortho pixels per DEM pixel); absent one, a
+shaded-relief texture is derived from the surface (:mod:`rfodg_jax.terrain.relief`).
 
 Everything here is host-side I/O and NumPy; :meth:`Region.heightfield` hands the JAX side its grid.
 """
@@ -14,6 +18,7 @@ Everything here is host-side I/O and NumPy; :meth:`Region.heightfield` hands the
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import shutil
@@ -21,15 +26,18 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
-from rasterio.enums import MaskFlags, Resampling
+from pyproj import CRS as PyprojCRS
+from pyproj import Transformer
 from rasterio.fill import fillnodata
 from rasterio.transform import Affine
-from rasterio.warp import reproject
+from scipy.ndimage import map_coordinates
 
 from rfodg_jax.core.errors import TerrainError
 from rfodg_jax.core.heightfield import Heightfield, make_heightfield
 from rfodg_jax.dataset.atomic import atomic_path
-from rfodg_jax.terrain.world_frame import WorldFrame, world_frame_for
+from rfodg_jax.terrain.world_frame import WorldFrame, is_transverse_mercator, source_frame_for, world_frame_for
+
+log = logging.getLogger("rfodg_jax")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,26 +68,47 @@ class WorldGrid:
 
 @dataclasses.dataclass
 class Region:
-    """The terrain actually used, in the world frame (host arrays, north-up like the GeoTIFFs)."""
+    """The terrain actually used, in the world frame (host arrays, north-up like the GeoTIFFs).
+
+    ``dem_m`` is the elevation reference (the bare-earth DTM when a DSM is given): the
+    ``terrain_elevation`` column. ``surface_m`` (the DSM if there is one, else the DEM) is what the
+    vehicle, LiDAR and camera see, and what placement and mission clearance keep away from."""
 
     grid: WorldGrid  # DEM grid
     dem_m: np.ndarray  # (ny, nx) float32, metres AMSL
     ortho_grid: WorldGrid
     ortho_rgb: np.ndarray  # (H, W, 3) uint8
     source_dem: str
-    source_ortho: str | None  # None: shaded relief derived from the DEM
+    source_ortho: str | None  # None: shaded relief derived from the surface
     nodata_filled: int  # source DEM pixels that were holes and got interpolated
     ortho_file: str | None = None  # an existing GeoTIFF already on ortho_grid (copied, not rewritten)
     ortho_coverage: float = 1.0  # fraction of ortho pixels that the source orthophoto covered
+    dsm_m: np.ndarray | None = None  # (ny, nx) float32 on the DEM grid, metres AMSL
+    source_dsm: str | None = None
+    dsm_nodata_filled: int = 0
+    ortho_record: dict | None = None  # bands, stretch, files (rfodg_jax.terrain.imagery)
+    resampling: dict | None = None  # how the DEM became the world grid
+
+    @property
+    def surface_m(self) -> np.ndarray:
+        return self.dem_m if self.dsm_m is None else self.dsm_m
 
     @property
     def frame(self) -> WorldFrame:
         return self.grid.frame
 
     def heightfield(self) -> Heightfield:
+        """The surface the sensors and the vehicle see (the DSM if there is one, else the DEM)."""
+        return self._heightfield(self.surface_m)
+
+    def dem_heightfield(self) -> Heightfield:
+        """The elevation reference (the DEM / bare-earth DTM), bilinear."""
+        return self._heightfield(self.dem_m)
+
+    def _heightfield(self, z_north_up) -> Heightfield:
         g = self.grid
         return make_heightfield(
-            np.flipud(self.dem_m),
+            np.flipud(z_north_up),
             x0_m=g.x_left_m + 0.5 * g.res_m,
             y0_m=g.y_top_m - (g.ny - 0.5) * g.res_m,
             dx_m=g.res_m,
@@ -123,19 +152,19 @@ def _open(path, what: str):
     return ds
 
 
-def read_dem_source(path):
+def read_dem_source(path, what: str = "DEM"):
     """Read a single-band elevation GeoTIFF: (heights float32 with NaN holes, crs, transform)."""
-    with _open(path, "DEM") as ds:
+    with _open(path, what) as ds:
         if ds.count != 1:
             raise TerrainError(
-                f"DEM file {path} has {ds.count} bands; an elevation model must have exactly one "
+                f"{what} file {path} has {ds.count} bands; an elevation model must have exactly one "
                 "(extract the elevation band, e.g. gdal_translate -b 1)"
             )
         band = ds.read(1, masked=True)
         z = np.ma.filled(band.astype(np.float32), np.nan)
         z[~np.isfinite(z)] = np.nan
         if np.isnan(z).all():
-            raise TerrainError(f"DEM file {path} holds no valid elevation: every pixel is nodata ({ds.nodata})")
+            raise TerrainError(f"{what} file {path} holds no valid elevation: every pixel is nodata ({ds.nodata})")
         return z, ds.crs, ds.transform
 
 
@@ -160,18 +189,56 @@ def fill_holes(z: np.ndarray):
 # The world grid
 
 
-def world_grid_for(crs, transform: Affine, width: int, height: int, resolution_m: float | None = None) -> WorldGrid:
-    """The world frame and the largest north-up grid inside the source footprint.
+# World grids above this many nodes are not oversampled further (terrain.oversample is lowered,
+# with a warning): the grid, its cell records and the renderer's min/max pyramid live on the device.
+MAX_OVERSAMPLED_NODES = 8_000_000
 
-    The footprint is taken through the source's edge pixel centres, so every world pixel centre
-    has four source neighbours for bilinear resampling. ``resolution_m`` None picks the finer of
-    the source's two pixel sizes in metres at its centre, rounded to 0.1 m.
+
+def _source_grid(crs, transform: Affine, width: int, height: int, resolution_m) -> WorldGrid | None:
+    """The DEM's own grid as the world grid, when its CRS is a transverse Mercator in metres (UTM
+    included) with square north-up pixels and ``resolution_m`` is None or the pixel size: the
+    world frame is the source CRS with its origin moved to the pixel corner nearest the centre, so
+    no height is resampled."""
+    if not is_transverse_mercator(crs):
+        return None
+    px, py = transform.a, -transform.e
+    if not (px > 0 and py > 0 and abs(px - py) <= 1e-9 * px):
+        return None
+    if resolution_m is not None and abs(float(resolution_m) - px) > 1e-9 * px:
+        return None
+    e0, n0 = transform @ (width // 2, height // 2)
+    frame = source_frame_for(crs.to_wkt() if hasattr(crs, "to_wkt") else crs, (e0, n0))
+    left, top = transform @ (0, 0)
+    return WorldGrid(frame, x_left_m=left - e0, y_top_m=top - n0, res_m=float(px), nx=width, ny=height)
+
+
+def world_grid_for(
+    crs, transform: Affine, width: int, height: int, resolution_m: float | None = None, oversample: int = 4
+) -> WorldGrid:
+    """The world frame and grid for a source DEM (docs/terrain.md, "World frame and grid").
+
+    A transverse-Mercator DEM (UTM included) with square pixels keeps its own grid (see
+    :func:`_source_grid`). Otherwise the frame is the local transverse Mercator at the footprint's
+    centre and the grid the largest north-up rectangle inside the source footprint, taken through
+    the source's edge pixel centres so every world node has four source neighbours.
+    ``resolution_m`` None picks the finer of the source's two pixel sizes in metres at its centre
+    divided by ``oversample`` (rounded to 0.1 m): heights resampled onto a grid at the source's own
+    spacing lose the source's relief between nodes (1.0 m RMSE on the Taif SRTM DEM against the
+    source's bilinear surface; 0.14 m at 4× oversampling, docs/terrain.md). Oversampling stops
+    below :data:`MAX_OVERSAMPLED_NODES` nodes.
     """
     from rasterio.warp import transform as warp_transform
 
+    kept = _source_grid(crs, transform, width, height, resolution_m)
+    if kept is not None:
+        return kept
     left, top = transform @ (0, 0)
     right, bottom = transform @ (width, height)
-    frame = world_frame_for(crs, (min(left, right), min(top, bottom), max(left, right), max(top, bottom)))
+    bounds = (min(left, right), min(top, bottom), max(left, right), max(top, bottom))
+    if is_transverse_mercator(crs):  # another pixel size asked for: the source's frame, resampled
+        frame = source_frame_for(crs.to_wkt(), transform @ (width // 2, height // 2))
+    else:
+        frame = world_frame_for(crs, bounds)
     dst = frame.crs
 
     def to_world(cols, rows):
@@ -191,6 +258,9 @@ def world_grid_for(crs, transform: Affine, width: int, height: int, resolution_m
     if xmax <= xmin or ymax <= ymin:
         raise TerrainError("DEM footprint is degenerate in the world frame (is the geotransform right?)")
 
+    def nodes(res):
+        return (int(math.floor((xmax - xmin) / res + 1e-9)) + 1) * (int(math.floor((ymax - ymin) / res + 1e-9)) + 1)
+
     if resolution_m is None:
         cx, cy = (width - 1) / 2, (height - 1) / 2
         x0, y0 = to_world([cx], [cy])
@@ -198,7 +268,20 @@ def world_grid_for(crs, transform: Affine, width: int, height: int, resolution_m
         x2, y2 = to_world([cx], [cy + 1])
         px = math.hypot(x1[0] - x0[0], y1[0] - y0[0])
         py = math.hypot(x2[0] - x0[0], y2[0] - y0[0])
-        resolution_m = round(min(px, py), 1)
+        k = int(oversample)
+        if k < 1:
+            raise TerrainError(f"terrain.oversample must be an integer >= 1, got {oversample}")
+        while k > 1 and nodes(round(min(px, py) / k, 1)) > MAX_OVERSAMPLED_NODES:
+            k -= 1
+        if k < int(oversample):
+            log.warning(
+                "terrain.oversample lowered from %d to %d: the world grid stays under %d nodes "
+                "(set terrain.resolution_m to choose the grid yourself)",
+                int(oversample),
+                k,
+                MAX_OVERSAMPLED_NODES,
+            )
+        resolution_m = max(round(min(px, py) / k, 1), 0.1)
     res = float(resolution_m)
     if not res > 0:
         raise TerrainError(f"terrain.resolution_m must be > 0, got {resolution_m}")
@@ -218,91 +301,43 @@ def ortho_factor(dem_res_m: float, ortho_res_m: float) -> int:
     return max(1, int(round(dem_res_m / ortho_res_m)))
 
 
+def is_source_grid(crs, transform: Affine, shape, grid: WorldGrid) -> bool:
+    """True when ``grid`` is the source raster's own pixel grid (the same projection, pixels and size)."""
+    if grid.frame.kind != "source_projection" or (grid.ny, grid.nx) != tuple(shape) or not is_transverse_mercator(crs):
+        return False
+    e0, n0 = grid.frame.false_origin_m
+    shifted = Affine(transform.a, 0.0, transform.c - e0, 0.0, transform.e, transform.f - n0)
+    same_crs = source_frame_for(crs.to_wkt(), (e0, n0)).crs == grid.frame.crs
+    return same_crs and shifted.almost_equals(grid.transform, precision=1e-6)
+
+
 def resample_dem(z_src, crs, transform, grid: WorldGrid) -> np.ndarray:
-    """Bilinear resampling of a hole-free source DEM onto the world grid (north-up float32)."""
-    out = np.full((grid.ny, grid.nx), np.nan, np.float32)
-    reproject(
-        z_src,
-        out,
-        src_transform=transform,
-        src_crs=crs,
-        src_nodata=np.nan,
-        dst_transform=grid.transform,
-        dst_crs=grid.frame.crs,
-        dst_nodata=np.nan,
-        resampling=Resampling.bilinear,
-    )
-    if np.isnan(out).any():
-        # Only possible at the very rim for strongly curved footprints; fill like source holes.
-        out, _ = fill_holes(out)
+    """A hole-free source elevation raster on the world grid (north-up float32).
+
+    The source's own grid is copied. Otherwise each world node is taken to the source CRS with
+    PROJ (exactly, in float64) and the source is interpolated bilinearly between its four
+    neighbouring pixel centres: GDAL's warper approximates the transformation (to 1/8 pixel) and
+    widens its kernel, which on the Taif DEM put the nodes 0.35 m RMS (4.9 m at worst) off the
+    source's own bilinear surface."""
+    z_src = np.asarray(z_src, np.float32)
+    if is_source_grid(crs, transform, z_src.shape, grid):
+        return z_src.copy()
+    to_src = Transformer.from_crs(grid.frame.crs, PyprojCRS.from_user_input(crs.to_wkt()), always_xy=True)
+    inv = ~transform
+    xs = grid.x_left_m + (np.arange(grid.nx) + 0.5) * grid.res_m
+    out = np.empty((grid.ny, grid.nx), np.float32)
+    step = max(1, 1_000_000 // grid.nx)  # rows per PROJ call: bounded memory for any grid
+    for r0 in range(0, grid.ny, step):
+        r1 = min(grid.ny, r0 + step)
+        ys = grid.y_top_m - (np.arange(r0, r1) + 0.5) * grid.res_m
+        X, Y = np.meshgrid(xs, ys)
+        sx, sy = to_src.transform(X, Y)
+        col, row = inv * (sx, sy)
+        rc = np.stack([np.asarray(row) - 0.5, np.asarray(col) - 0.5])  # pixel-centre coordinates
+        out[r0:r1] = map_coordinates(z_src, rc, order=1, mode="nearest", output=np.float64)
+    if not np.isfinite(out).all():
+        out, _ = fill_holes(np.where(np.isfinite(out), out, np.nan).astype(np.float32))
     return out
-
-
-def _same_grid(ds, grid: WorldGrid) -> bool:
-    return (
-        ds.width == grid.nx
-        and ds.height == grid.ny
-        and ds.crs == grid.frame.crs
-        and ds.transform.almost_equals(grid.transform, precision=1e-6)
-    )
-
-
-def _valid_mask(ds) -> np.ndarray:
-    """The dataset's valid-pixel mask; all True without reading it when GDAL says every pixel is
-    valid (no nodata, alpha or mask band: reading a 57-megapixel mask costs seconds)."""
-    if all(MaskFlags.all_valid in flags for flags in ds.mask_flag_enums):
-        return np.ones((ds.height, ds.width), bool)
-    return ds.dataset_mask() > 0
-
-
-def read_ortho(path, grid: WorldGrid):
-    """Resample an RGB(A) orthophoto GeoTIFF onto ``grid``.
-
-    Returns (rgb uint8 (H, W, 3), coverage fraction, valid mask (H, W) bool, already_on_grid)."""
-    with _open(path, "orthophoto") as ds:
-        if ds.count < 3:
-            raise TerrainError(
-                f"orthophoto file {path} has {ds.count} band(s); an RGB orthophoto needs 3 (or 4 with alpha)"
-            )
-        if ds.dtypes[0] not in ("uint8", "uint16"):
-            raise TerrainError(f"orthophoto file {path} has sample type {ds.dtypes[0]}; expected uint8 or uint16 RGB")
-        scale = 1.0 / 257.0 if ds.dtypes[0] == "uint16" else 1.0
-        if _same_grid(ds, grid):
-            rgb = ds.read([1, 2, 3])
-            valid = _valid_mask(ds)
-            on_grid = True
-        else:
-            rgb = np.zeros((3, grid.ny, grid.nx), np.float32)
-            src_mask = ds.dataset_mask().astype(np.float32)
-            for b in range(3):
-                reproject(
-                    rasterio.band(ds, b + 1),
-                    rgb[b],
-                    dst_transform=grid.transform,
-                    dst_crs=grid.frame.crs,
-                    resampling=Resampling.bilinear,
-                    num_threads=os.cpu_count() or 1,
-                )
-            valid_f = np.zeros((grid.ny, grid.nx), np.float32)
-            reproject(
-                src_mask,
-                valid_f,
-                src_transform=ds.transform,
-                src_crs=ds.crs,
-                dst_transform=grid.transform,
-                dst_crs=grid.frame.crs,
-                resampling=Resampling.nearest,
-                dst_nodata=0,
-            )
-            valid = valid_f > 0
-            on_grid = False
-    rgb = np.moveaxis(rgb, 0, -1)
-    if rgb.dtype != np.uint8 or scale != 1.0:
-        rgb = np.clip(rgb * scale, 0, 255).astype(np.uint8)
-    coverage = float(valid.mean())
-    if coverage == 0.0:
-        raise TerrainError(f"orthophoto file {path} does not overlap the DEM's region at all")
-    return np.ascontiguousarray(rgb), coverage, valid, on_grid
 
 
 # ----------------------------------------------------------------------------------------------
@@ -310,39 +345,121 @@ def read_ortho(path, grid: WorldGrid):
 
 
 def load_region(
-    dem_path, ortho_path=None, resolution_m=None, ortho_resolution_m=1.0, relief_resolution_m=None
+    dem_path,
+    ortho=None,
+    resolution_m=None,
+    ortho_resolution_m=1.0,
+    relief_resolution_m=None,
+    dsm_path=None,
+    oversample: int = 4,
 ) -> Region:
-    """Load a DEM (and optionally an orthophoto) into the world frame."""
+    """Load a DEM (and optionally a DSM and an orthophoto) into the world frame.
+
+    ``ortho`` is a path, a list of paths or an :class:`rfodg_jax.terrain.imagery.OrthoSource`
+    (bands, stretch); None derives a shaded relief. The DEM decides the world frame and grid; a DSM
+    is resampled onto the same grid (copied where it already is that grid)."""
     from rfodg_jax.terrain.relief import shaded_relief
 
     z_src, crs, transform = read_dem_source(dem_path)
     z_src, n_filled = fill_holes(z_src)
-    grid = world_grid_for(crs, transform, z_src.shape[1], z_src.shape[0], resolution_m)
+    grid = world_grid_for(crs, transform, z_src.shape[1], z_src.shape[0], resolution_m, oversample)
     dem = resample_dem(z_src, crs, transform, grid)
+    dsm, dsm_filled = None, 0
+    if dsm_path is not None:
+        dsm, dsm_filled = read_dsm(dsm_path, grid)
+    surface = dem if dsm is None else dsm
+    common = dict(
+        source_dem=str(dem_path),
+        nodata_filled=n_filled,
+        dsm_m=dsm,
+        source_dsm=None if dsm_path is None else str(dsm_path),
+        dsm_nodata_filled=dsm_filled,
+        resampling=_resampling_record(crs, transform, z_src.shape, grid, oversample),
+    )
 
-    if ortho_path is not None:
+    if ortho is not None:
+        from rfodg_jax.terrain import imagery
+
+        if isinstance(ortho, imagery.OrthoSource):
+            src = ortho
+        else:
+            paths = [ortho] if isinstance(ortho, (str, os.PathLike)) else list(ortho)
+            src = imagery.OrthoSource(paths=tuple(str(p) for p in paths))
         ogrid = grid.refined(ortho_factor(grid.res_m, ortho_resolution_m))
-        rgb, coverage, valid, on_grid = read_ortho(ortho_path, ogrid)
-        if coverage < 1.0:
+        img = imagery.read_ortho(src, ogrid)
+        rgb = img.rgb
+        if img.coverage < 1.0:
             # Pixels the photo does not cover get the relief texture rather than black.
-            relief = shaded_relief(dem, grid.res_m, out_shape=(ogrid.ny, ogrid.nx))
-            rgb = np.where(valid[..., None], rgb, relief)
+            relief = shaded_relief(surface, grid.res_m, out_shape=(ogrid.ny, ogrid.nx))
+            rgb = np.where(img.valid[..., None], rgb, relief)
         return Region(
             grid,
             dem,
             ogrid,
             rgb,
-            str(dem_path),
-            str(ortho_path),
-            n_filled,
-            ortho_file=str(ortho_path) if on_grid and coverage == 1.0 else None,
-            ortho_coverage=coverage,
+            source_ortho=", ".join(src.paths),
+            ortho_file=img.on_grid_file if img.coverage == 1.0 else None,
+            ortho_coverage=img.coverage,
+            ortho_record=img.record,
+            **common,
         )
 
     res = grid.res_m if relief_resolution_m is None else relief_resolution_m
     ogrid = grid.refined(ortho_factor(grid.res_m, res))
-    rgb = shaded_relief(dem, grid.res_m, out_shape=(ogrid.ny, ogrid.nx))
-    return Region(grid, dem, ogrid, rgb, str(dem_path), None, n_filled)
+    rgb = shaded_relief(surface, grid.res_m, out_shape=(ogrid.ny, ogrid.nx))
+    return Region(grid, dem, ogrid, rgb, source_ortho=None, **common)
+
+
+def read_dsm(path, grid: WorldGrid):
+    """A surface model on the DEM's world grid: (heights north-up float32, source holes filled)."""
+    z, crs, transform = read_dem_source(path, what="DSM")
+    z, n = fill_holes(z)
+    try:
+        out = resample_dem(z, crs, transform, grid)
+    except Exception as e:  # PROJ cannot take the world frame to the DSM's CRS
+        raise TerrainError(f"DSM file {path} cannot be placed in the world frame: {e}") from None
+    # The DSM must cover the DEM's region: nodes outside its footprint are clamped to its edge.
+    if not _covers(crs, transform, z.shape, grid):
+        raise TerrainError(
+            f"DSM file {path} does not cover the DEM's region (give a DSM over the same area as terrain.dem)"
+        )
+    return out, n
+
+
+def _covers(crs, transform: Affine, shape, grid: WorldGrid, tol_px: float = 0.51) -> bool:
+    """True when every world node lies within half a source pixel of the source raster's pixel centres."""
+    x0, y0, x1, y1 = grid.bounds_m
+    h = grid.res_m / 2
+    xs = np.concatenate([np.linspace(x0 + h, x1 - h, 33), np.full(33, x1 - h), np.linspace(x0 + h, x1 - h, 33)])
+    xs = np.concatenate([xs, np.full(33, x0 + h)])
+    ys = np.concatenate([np.full(33, y0 + h), np.linspace(y0 + h, y1 - h, 33), np.full(33, y1 - h)])
+    ys = np.concatenate([ys, np.linspace(y0 + h, y1 - h, 33)])
+    sx, sy = Transformer.from_crs(grid.frame.crs, PyprojCRS.from_user_input(crs.to_wkt()), always_xy=True).transform(
+        xs, ys
+    )
+    col, row = ~transform * (np.asarray(sx), np.asarray(sy))
+    col, row = np.asarray(col) - 0.5, np.asarray(row) - 0.5
+    ny, nx = shape
+    return bool(
+        np.all(np.isfinite(col))
+        and col.min() >= -tol_px
+        and row.min() >= -tol_px
+        and col.max() <= nx - 1 + tol_px
+        and row.max() <= ny - 1 + tol_px
+    )
+
+
+def _resampling_record(crs, transform, shape, grid: WorldGrid, oversample: int) -> dict:
+    """How the DEM became the world grid (manifest ``region.resampling``)."""
+    if is_source_grid(crs, transform, shape, grid):
+        return {"method": "none: the source grid is the world grid", "source_pixels_per_node": 1.0}
+    return {
+        "method": "bilinear between the source pixel centres, each world node taken to the source CRS by PROJ",
+        "oversample": int(oversample),
+        "world_resolution_m": grid.res_m,
+        "source_pixel": [abs(transform.a), abs(transform.e)],
+        "source_pixel_units": "degree" if not PyprojCRS.from_user_input(crs.to_wkt()).is_projected else "metre",
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -379,6 +496,7 @@ def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None):
 
 
 REGION_FILES = {"dem": "region/dem.tif", "ortho": "region/ortho.tif"}  # relative to the dataset
+DSM_FILE = "region/dsm.tif"
 
 
 def write_region(region: Region, region_dir) -> dict:
@@ -386,9 +504,13 @@ def write_region(region: Region, region_dir) -> dict:
     region_dir = Path(region_dir)
     region_dir.mkdir(parents=True, exist_ok=True)
     write_geotiff(region_dir / "dem.tif", region.dem_m, region.grid)
+    files = dict(REGION_FILES)
+    if region.dsm_m is not None:
+        write_geotiff(region_dir / "dsm.tif", region.dsm_m, region.grid)
+        files["dsm"] = DSM_FILE
     if region.ortho_file is not None:
         with atomic_path(region_dir / "ortho.tif") as tmp:
             shutil.copyfile(region.ortho_file, tmp)
     else:
         write_geotiff(region_dir / "ortho.tif", region.ortho_rgb, region.ortho_grid)
-    return dict(REGION_FILES)
+    return files
