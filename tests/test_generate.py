@@ -141,7 +141,8 @@ def test_region_files(dataset):
         x0, y0, x1, y1 = m["region"]["bounds_world"]
         assert ds.bounds.left == pytest.approx(x0) and ds.bounds.top == pytest.approx(y1)
     with rasterio.open(dataset / m["region"]["ortho"]) as ds:
-        assert ds.count == 3 and ds.res[0] <= 1.0 and ds.crs == rasterio.open(dataset / m["region"]["dem"]).crs
+        # 1 m asked, rounded so 7 ortho pixels nest in each 7.2 m world-grid pixel
+        assert ds.count == 3 and ds.res[0] <= 1.03 and ds.crs == rasterio.open(dataset / m["region"]["dem"]).crs
     img = cv2.imread(str(dataset / m["region"]["overview"]))
     assert img is not None and img.shape[1] == 1600
 
@@ -292,6 +293,8 @@ def test_cli_end_to_end_on_the_real_taif_dem(tmp_path, taif_dem):
     assert ev["aggregate"]["flights"] == 3 and ev["checks_failed"] == []
     for f in ev["flights"]:  # flown in the valleys, as the experiment asks
         assert f["elevation"]["elevation_min_m"] >= 740 and f["elevation"]["elevation_max_m"] <= 1050
+        # terrain_elevation against the source DEM (rasterio, at the true positions): ≤ 0.3 m (issue 18)
+        assert f["elevation"]["truth"]["rmse_m"] <= 0.3
         assert 0.05 <= f["alignment"]["horizontal_length_km"] <= 0.1
     assert (out / "eval" / "report.md").is_file()
     # the default job flies on its onboard estimate, recorded beside the truth

@@ -300,3 +300,25 @@ def test_bad_missions_through_the_command_are_one_line_and_exit_2(tmp_path, plan
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert res.stderr.strip().count("\n") == 0 and "bad.plan is not a QGroundControl plan" in res.stderr
     assert not out.exists()
+
+
+def test_mission_clearance_is_kept_above_the_dsm(plans, tmp_path):
+    """With terrain.dsm the planner's clearance check is against the surface: the straight plan
+    clears the bare-earth DEM by ≥ 47 m but not a 60 m canopy on it (cleared around home, so the
+    relative altitudes, above the surface under home as PX4's are above where it armed, stay put)."""
+    from rfodg_jax.flights.missions.plan import MissionConfig, plan_flights
+    from rfodg_jax.terrain import region as terrain
+
+    with rasterio.open(TAIF_DEM) as ds:
+        z = ds.read(1).astype(np.float32)
+        profile = {**ds.profile, "dtype": "float32", "nodata": None}
+        col, row = ~ds.transform * (HOME[1], HOME[0])
+        rr, cc = np.mgrid[0 : ds.height, 0 : ds.width]
+        canopy = np.where(np.hypot(rr - row, cc - col) > 10, 60.0, 0.0)  # beyond ≈ 300 m of home
+        dsm = np.where(z == ds.nodata, np.nan, z + canopy).astype(np.float32)
+    with rasterio.open(tmp_path / "dsm.tif", "w", **profile) as out:
+        out.write(dsm, 1)
+    mc = MissionConfig(file=str(plans["straight"]))
+    plan_flights(mc, terrain.load_region(TAIF_DEM), 0, [0])  # clears the DEM
+    with pytest.raises(MissionError, match=r"straight\.plan: flight 0, leg .* mission\.terrain_clearance_m"):
+        plan_flights(mc, terrain.load_region(TAIF_DEM, dsm_path=tmp_path / "dsm.tif"), 0, [0])

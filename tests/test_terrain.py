@@ -33,7 +33,7 @@ def test_taif_heights_match_rasterio_sampling(taif_dem):
     assert np.median(err) < 1.5
     assert np.sqrt(np.mean(err**2)) < 3.0
     assert np.percentile(err, 99) < 12.0
-    assert region.frame.crs.is_projected and region.grid.res_m == pytest.approx(28.8)
+    assert region.frame.crs.is_projected and region.grid.res_m == pytest.approx(28.8 / 4)  # oversampled 4×
     assert abs(region.frame.origin_lon - 40.2247) < 1e-3 and abs(region.frame.origin_lat - 21.2861) < 1e-3
 
 
@@ -133,7 +133,9 @@ def test_heightfield_matches_mujoco_ray_on_grid_lines(sim):
         i, j = rng.integers(1, nx - 2), rng.integers(1, ny - 2)
         fu = rng.uniform(0, 1) if rng.uniform() < 0.5 else 0.0  # along a grid row, or at a node
         x = float(hf.x0_m) + (i + fu) * float(hf.dx_m)
-        y = float(hf.y0_m) + j * float(hf.dy_m)
+        # a hair off the grid row: a ray exactly on a triangle edge can slip through mj_ray's hfield
+        # test to the base box (seen with the UTM grid kept, where node rows are exact binary numbers)
+        y = float(hf.y0_m) + (j + 1e-5) * float(hf.dy_m)
         geomid = np.zeros(1, np.int32)
         dist = mujoco.mj_ray(mj, data, np.array([x, y, 5000.0]), np.array([0, 0, -1.0]), None, 1, -1, geomid)
         assert dist > 0, "ray missed the terrain"
@@ -151,7 +153,7 @@ def test_default_region_mimics_the_paper_region(default_region):
         assert 0 < z.mask.sum() < 500  # a few SRTM-like voids
         assert 700 <= z.min() <= 800 and 1050 <= z.max() <= 1300
     with rasterio.open(ortho) as ds:
-        assert ds.count == 3 and ds.res[0] <= 1.0
+        assert ds.count == 3 and ds.res[0] <= 1.03  # 1 m, rounded to nest 7 pixels in each 7.2 m DEM pixel
     region = terrain.load_region(dem, ortho)
     assert region.ortho_file == str(ortho)  # already on the world grid: used as is
     assert region.nodata_filled == int(z.mask.sum())

@@ -86,9 +86,9 @@ class WorldFrame:
         return np.asarray(x), np.asarray(y)
 
     def factors(self, lon_deg: float, lat_deg: float) -> tuple[float, float]:
-        """(scale factor, grid convergence in degrees) of the world projection at a point: a world
-        metre is ``scale`` metres on the ellipsoid, and grid north lies ``convergence`` degrees
-        east of true north (PROJ's meridian convergence)."""
+        """(scale factor, grid convergence in degrees) of the world projection at a point: a distance
+        in world metres is ``scale`` × the distance on the ellipsoid, and ``convergence`` is the
+        angle between grid north and true north (PROJ's meridian convergence)."""
         f = Proj(self.crs).get_factors(lon_deg, lat_deg)
         return float(f.meridional_scale), float(f.meridian_convergence)
 
@@ -169,6 +169,16 @@ def source_frame_for(crs, origin_xy) -> WorldFrame:
         elif p["name"] == "False northing":
             p["value"] = float(p["value"]) - n0
     conv["name"] = f"{conv.get('name', 'Transverse Mercator')}, world origin at E {e0:.3f} N {n0:.3f}"
+    # No longer the registered CRS (nor its registered conversion): drop their authority codes,
+    # so that nothing reading the WKT takes it for, e.g., EPSG:32637 with its usual false origin.
+    conv.pop("id", None)
+    node = d
+    while node.get("type") in ("BoundCRS", "CompoundCRS"):
+        node.pop("id", None)
+        node = node["source_crs"] if node["type"] == "BoundCRS" else node["components"][0]
+    node.pop("id", None)
+    node["name"] = f"{node.get('name', 'transverse Mercator')} (rfodg world frame)"
+    d.pop("id", None)
     world = CRS.from_json_dict(d)
     lon, lat = Transformer.from_crs(world, CRS.from_epsg(4326), always_xy=True).transform(0.0, 0.0)
     src = crs.to_string()
