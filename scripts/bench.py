@@ -236,21 +236,31 @@ def bench_breakdown(region, batch: int, steps: int, repeats: int, engine: str) -
     return out
 
 
-def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: bool, march: str = "auto") -> dict:
-    """Frames at random poses 40-110 m above the default region (level ± a few degrees, any yaw)."""
+def bench_render(
+    region,
+    n_frames: int,
+    vmap_frames: int,
+    repeats: int,
+    write: bool,
+    march: str = "auto",
+    texture_filter: str = "trilinear",
+    agl_m: float | None = None,
+) -> dict:
+    """Frames at random poses 40-110 m above the default region (level ± a few degrees, any yaw), or
+    all ``agl_m`` above it, kept far enough inside the region (0.8·agl_m) that every ray meets terrain."""
     from rfodg_jax.render import appearance, frames, raymarch, texture  # GDAL/OpenCV only where frames are made
 
     hf = region.heightfield()
     scene = raymarch.make_scene(hf, texture.texture_of(region))
     cam_cfg = suite.SuiteConfig.from_cfg(schema.default("sensors"), 200.0, 200.0).camera
     cam = raymarch.camera_for(cam_cfg)
-    cfg = raymarch.RenderConfig.from_cfg(schema.default("render", march=march))
+    cfg = raymarch.RenderConfig.from_cfg(schema.default("render", march=march, texture_filter=texture_filter))
     rng = np.random.default_rng(0)
     x0, y0, x1, y1 = hf.bounds_m()
-    x, y = rng.uniform(x0 + 300, x1 - 300, n_frames), rng.uniform(y0 + 300, y1 - 300, n_frames)
-    z = np.asarray(height_at(hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + rng.uniform(
-        40, 110, n_frames
-    )
+    m = 300.0 if agl_m is None else max(300.0, 0.8 * agl_m)
+    x, y = rng.uniform(x0 + m, x1 - m, n_frames), rng.uniform(y0 + m, y1 - m, n_frames)
+    agl = rng.uniform(40, 110, n_frames) if agl_m is None else np.full(n_frames, agl_m)
+    z = np.asarray(height_at(hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + agl
     r, pch, yaw = rng.normal(0, 0.05, n_frames), rng.normal(0, 0.05, n_frames), rng.uniform(0, 2 * np.pi, n_frames)
     q = rpy_to_quat_wxyz(r, pch, yaw)
     p = jnp.asarray(np.c_[x, y, z], jnp.float32)
@@ -272,6 +282,8 @@ def bench_render(region, n_frames: int, vmap_frames: int, repeats: int, write: b
         "batch": n_frames,
         "vmap_frames": vmap_frames,
         "march": march,
+        "texture_filter": texture_filter,
+        "agl_m": "40-110" if agl_m is None else agl_m,
         "compile_s": round(compile_s, 2),
         "wall_s": round(render_s, 3),
         "frames_per_s": n_frames / render_s,
@@ -541,6 +553,20 @@ def main():
         choices=["auto", "early_exit", "unrolled"],
         help="ray-march loop forms to time (render.march)",
     )
+    ap.add_argument(
+        "--texture-filter",
+        nargs="*",
+        default=["trilinear"],
+        choices=["trilinear", "bilinear"],
+        help="texture filters to time (render.texture_filter)",
+    )
+    ap.add_argument(
+        "--render-agl",
+        type=float,
+        nargs="*",
+        default=[],
+        help="heights above the terrain (m) for the renderer's frames, each its own row (default: random 40-110 m)",
+    )
     ap.add_argument("--e2e", type=int, nargs="*", default=[], help="flight counts for end-to-end runs to disk")
     ap.add_argument("--e2e-seconds", type=float, default=60.0)
     ap.add_argument(
@@ -610,15 +636,17 @@ def main():
                     flush=True,
                 )
     for n in a.render_batches:
-        for march in a.render_march:
-            v = a.render_vmap or (1 if jax.default_backend() == "cpu" else min(n, 1024))
-            r = bench_render(region, n, v, a.repeats, not a.no_png, march)
-            results.append(r)
-            print(
-                f"  render frames={n} march={march} {r['frames_per_s']:.3g} frames/s, with PNG "
-                f"{r.get('render_png_frames_per_s', float('nan')):.3g}",
-                flush=True,
-            )
+        for agl in a.render_agl or [None]:
+            for filt in a.texture_filter:
+                for march in a.render_march:
+                    v = a.render_vmap or (1 if jax.default_backend() == "cpu" else min(n, 1024))
+                    r = bench_render(region, n, v, a.repeats, not a.no_png, march, filt, agl)
+                    results.append(r)
+                    print(
+                        f"  render frames={n} agl={r['agl_m']} filter={filt} march={march} "
+                        f"{r['frames_per_s']:.3g} frames/s, with PNG {r.get('render_png_frames_per_s', float('nan')):.3g}",
+                        flush=True,
+                    )
     for n in a.e2e:
         r = bench_e2e(n, a.e2e_seconds, a.e2e_set)
         results.append(r)
@@ -685,11 +713,13 @@ def main():
     rr = [r for r in results if r["bench"] == "render"]
     if rr:
         print(
-            f"\n{'render':8} {'frames':>7} {'vmap':>5} {'march':>10} {'frames/s':>10} {'+PNG f/s':>9} {'KB/frame':>8} {'compile s':>9}"
+            f"\n{'render':8} {'frames':>7} {'vmap':>5} {'AGL m':>7} {'filter':>9} {'march':>10} {'frames/s':>10} "
+            f"{'+PNG f/s':>9} {'KB/frame':>8} {'compile s':>9}"
         )
         for r in rr:
             print(
-                f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['march']:>10} {r['frames_per_s']:>10.3g} "
+                f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['agl_m']!s:>7} {r['texture_filter']:>9} "
+                f"{r['march']:>10} {r['frames_per_s']:>10.3g} "
                 f""
                 f"{r.get('render_png_frames_per_s', float('nan')):>9.3g} {r.get('png_kb_per_frame', float('nan')):>8.1f} {r['compile_s']:>9}"
             )

@@ -4,9 +4,12 @@ For one frame (vmap for many): each pixel's ray leaves the optical centre along 
 the optical frame (x right, y down, z forward; the pixel's undistorted normalised coordinates with
 z = 1, so the ray parameter *is* the z-depth), is cut to the stretch that can meet terrain (between
 the DEM's lowest and highest points and inside the grid), marched and refined by
-:func:`rfodg_jax.core.heightfield.ray_cast`, and takes the bilinear orthophoto colour at its first hit,
-so nearer terrain hides farther terrain. Rays that hit nothing (sky, off the map) get the sky
-colour and depth 0, the "no measurement" value of ROS 16-bit depth images.
+:func:`rfodg_jax.core.heightfield.ray_cast`, and takes the orthophoto colour at its first hit, so
+nearer terrain hides farther terrain. That colour is filtered by the pixel's ground footprint
+(``render.texture_filter=trilinear``, the default: a mip-map level from analytic ray differentials,
+so frames do not alias where a pixel covers many orthophoto pixels, and are the bilinear colour
+where it covers at most one) or one bilinear sample (``bilinear``). Rays that hit nothing (sky, off
+the map) get the sky colour and depth 0, the "no measurement" value of ROS 16-bit depth images.
 """
 
 from __future__ import annotations
@@ -25,9 +28,11 @@ from rfodg_jax.core.heightfield import Heightfield, height_at, ray_cast, slab_li
 from rfodg_jax.core.math3d import quat_from_rotvec, quat_mul, quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.render import appearance as app
-from rfodg_jax.render.texture import Texture, sample_rgb
+from rfodg_jax.render.texture import Texture, sample_rgb, sample_rgb_trilinear
 
 MARCH_MODES = ("auto", "early_exit", "unrolled")
+# trilinear: mip-mapped by each pixel's ground footprint; bilinear: one sample of the full-resolution image
+TEXTURE_FILTERS = ("trilinear", "bilinear")
 
 
 def march_form(cfg: RenderConfig) -> str:
@@ -55,6 +60,7 @@ class RenderConfig:
     batch_frames: int = 0  # frames per device call (bounds device memory); 0: 64 on CPU, 1024 on GPU (at 320×240)
     png_workers: int = 0  # PNG encoders; 0: one per CPU core
     png_compression: int = 1  # cv2.IMWRITE_PNG_COMPRESSION 0–9 (lossless at every level)
+    texture_filter: str = "trilinear"  # TEXTURE_FILTERS; bilinear where a pixel covers ≤ 1 texel either way
     appearance: app.AppearanceConfig = app.AppearanceConfig()
 
     @classmethod
@@ -77,6 +83,11 @@ class RenderConfig:
         march = str(c.get("march", "auto"))
         if march not in MARCH_MODES:
             raise ConfigError(f"render.march must be one of {', '.join(MARCH_MODES)}, got {march!r}")
+        texture_filter = str(c.get("texture_filter", cls.texture_filter))
+        if texture_filter not in TEXTURE_FILTERS:
+            raise ConfigError(
+                f"render.texture_filter must be one of {', '.join(TEXTURE_FILTERS)}, got {texture_filter!r}"
+            )
         sky = tuple(float(v) for v in c.get("sky_rgb", cls.sky_rgb))
         if len(sky) != 3 or not all(0 <= v <= 1 for v in sky):
             raise ConfigError("render.sky_rgb must be three values in [0, 1]")
@@ -92,6 +103,7 @@ class RenderConfig:
             batch_frames=num("batch_frames", 0, 1 << 20, int) if c.get("batch_frames") is not None else 0,
             png_workers=num("png_workers", 0, 1024, int),
             png_compression=num("png_compression", 0, 9, int),
+            texture_filter=texture_filter,
             appearance=app.AppearanceConfig.from_cfg(c.get("appearance")),
         )
 
@@ -103,7 +115,13 @@ class RenderConfig:
     def manifest(self) -> dict:
         return {
             "enabled": self.enabled,
-            "renderer": "JAX ray-march of the heightfield (surface: see terrain_surface), bilinear orthophoto colour",
+            "renderer": "JAX ray-march of the heightfield (surface: see terrain_surface), "
+            + (
+                "trilinear mip-mapped orthophoto colour (level: log2 of the ground footprint in orthophoto pixels)"
+                if self.texture_filter == "trilinear"
+                else "bilinear orthophoto colour"
+            ),
+            "texture_filter": self.texture_filter,
             "march_steps": self.march_steps,
             "refine_steps": self.refine_steps,
             "march": self.march,
@@ -233,6 +251,66 @@ def terrain_normal_w(hf: Heightfield, x_m, y_m):
     return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
 
 
+def pixel_steps_opt(rays_opt):
+    """(du, dv) (H·W, 2): the change of each pixel's ray direction (optical x, y; z stays 1) for a
+    one-pixel step right / down: central differences of the rays (one-sided at the image edges), so
+    lens distortion is in them."""
+    H, W, _ = rays_opt.shape
+    xy = rays_opt[..., :2]
+    du = jnp.gradient(xy, axis=1) if W > 1 else jnp.zeros_like(xy)
+    dv = jnp.gradient(xy, axis=0) if H > 1 else jnp.zeros_like(xy)
+    return du.reshape(-1, 2), dv.reshape(-1, 2)
+
+
+def surface_slope(hf: Heightfield, x_m, y_m):
+    """(∂z/∂x, ∂z/∂y) of the surface ``hf.surface`` at world (x_m, y_m): the exact gradient of the
+    grid cell's bilinear patch (or triangle) there, from one gather of its corner record."""
+    ny, nx = hf.z_m.shape
+    u = jnp.clip((x_m - hf.x0_m) / hf.dx_m, 0.0, nx - 1.0)
+    v = jnp.clip((y_m - hf.y0_m) / hf.dy_m, 0.0, ny - 1.0)
+    i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, nx - 2)
+    j0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, ny - 2)
+    fu, fv = u - i0, v - j0
+    c = hf.cells_m[j0, i0]
+    z00, z01, z10, z11 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
+    if hf.surface == "triangles":
+        lower = fu >= fv  # (z00, z01, z11) below the diagonal, (z00, z10, z11) above it
+        gx = jnp.where(lower, z01 - z00, z11 - z10)
+        gy = jnp.where(lower, z11 - z01, z10 - z00)
+    else:
+        gx = (z01 - z00) * (1 - fv) + (z11 - z10) * fv
+        gy = (z10 - z00) * (1 - fu) + (z11 - z01) * fu
+    return gx / hf.dx_m, gy / hf.dy_m
+
+
+def footprint_lod(d, t, slope, du, dv, R_wo, res_m):
+    """log2 of each pixel's ground footprint in texture pixels, from analytic ray differentials.
+
+    For rays d (N, 3) (world, unnormalised, optical z = 1, so t (N,) is z-depth) meeting at
+    p = o + t·d a surface of normal n ∝ (−∂z/∂x, −∂z/∂y, 1) (``slope``: the two (N,) derivatives), a
+    change dd of the ray direction moves the hit point by dp = t·(dd − d·(n·dd)/(n·d)). The steps dd
+    of one pixel right / down are R_wo·(du, 0) and R_wo·(dv, 0) (du, dv: (N, 2), :func:`pixel_steps_opt`).
+    The footprint is max(|dp_u|, |dp_v|) over the horizontal (x, y) parts (the orthophoto is a
+    plan-view map), in units of res_m; −inf where t = 0 (no hit). Written component by component:
+    (N, 3) products would cost XLA layout transposes worth 10× the arithmetic on a CPU."""
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    nx, ny = -slope[0], -slope[1]
+    nd = nx * dx + ny * dy + dz
+    # hits face the ray (n·d < 0); bound grazing ones (and a normal smoothed past the silhouette)
+    nd = jnp.minimum(nd, -1e-3 * jnp.sqrt(dx * dx + dy * dy + dz * dz) * jnp.sqrt(nx * nx + ny * ny + 1))
+    n_r0 = nx * R_wo[0, 0] + ny * R_wo[1, 0] + R_wo[2, 0]  # n · (optical x axis in the world)
+    n_r1 = nx * R_wo[0, 1] + ny * R_wo[1, 1] + R_wo[2, 1]
+
+    def sq(step):
+        a, b = step[:, 0], step[:, 1]
+        k = (a * n_r0 + b * n_r1) / nd
+        px = t * (a * R_wo[0, 0] + b * R_wo[0, 1] - dx * k)
+        py = t * (a * R_wo[1, 0] + b * R_wo[1, 1] - dy * k)
+        return px * px + py * py
+
+    return 0.5 * jnp.log2(jnp.maximum(sq(du), sq(dv)) / (res_m * res_m))
+
+
 def camera_pose_w(cam: Camera, p_w_m, q_wxyz):
     """(optical centre in the world, m; R_world_optical) of a vehicle pose (base_link in the world)."""
     R_wb = quat_to_rot(q_wxyz / jnp.linalg.norm(q_wxyz))
@@ -273,7 +351,13 @@ def render_frame(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, lo
     t, ok = jax.vmap(one_ray)(d)
     p = o + jnp.where(ok, t, 0.0)[:, None] * d
     a = cfg.appearance
-    rgb = jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
+    if cfg.texture_filter == "trilinear":
+        du, dv = pixel_steps_opt(cam.rays_opt)
+        slope = surface_slope(scene.hf, p[:, 0], p[:, 1])
+        lod = footprint_lod(d, jnp.where(ok, t, 0.0), slope, du, dv, R_wo, scene.tex.res_m)
+        rgb = jax.vmap(lambda q, lv: sample_rgb_trilinear(scene.tex, q[0], q[1], lv))(p, lod)
+    else:
+        rgb = jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
     if a.season:
         rgb = app.season_shift(look, rgb)
     if a.sun:

@@ -5,7 +5,8 @@ Altitude references (QGroundControl AltitudeMode / MAV_FRAME): *relative* is abo
 position's ground (the surface under home), *AMSL* is taken as is, *terrain* is above the surface
 under the waypoint. The surface is the region's: the DSM where ``terrain.dsm`` is given (as PX4's
 home is where the vehicle armed, and its terrain altitude what its range sensor sees), else the DEM;
-the terrain-clearance check is against it too. The flight starts in the air at the takeoff waypoint (or the first waypoint), hovering;
+the terrain-clearance check is against it too.
+The flight starts in the air at the takeoff waypoint (or the first waypoint), hovering;
 a land (or return-to-launch) ends it ``land_agl_m`` above the ground at the landing point — the
 engine does not simulate ground contact at take-off and touch-down. Missions outside the loaded DEM
 are refused with both bounds, unless ``relocate`` moves them: the mission keeps its shape (metres
