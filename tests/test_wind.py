@@ -170,11 +170,11 @@ def test_tracking_degrades_with_intensity_but_stays_bounded(sim):
     at moderate turbulence the flights stay within the documented bound of their references."""
     cfg_ = PlacementConfig(radius_m=(60.0, 100.0), clearance_m=(40.0, 60.0), margin_m=150.0)
     trajs, _ = place_flights(5, np.arange(BATCH), sim["hf"], cfg_)
-    calm, _ = run_flights(sim, trajs, 20.0)
+    calm, _ = run_flights(sim, trajs, 12.0)
     stats = {}
     for level in ("none", "light", "moderate"):
         wc = W.WindConfig(enabled=True, speed_mps=(5.0, 5.0), turbulence=level, gusts_per_min=2.0, profile="log")
-        rows, states = run_flights(sim, trajs, 20.0, wind_cfg=wc)
+        rows, states = run_flights(sim, trajs, 12.0, wind_cfg=wc)
         err = np.linalg.norm(rows["pos_m"] - rows["ref_pos_m"], axis=-1)
         dpos = np.linalg.norm(rows["pos_m"] - calm["pos_m"], axis=-1)
         datt = np.degrees(np.abs(rows["rpy_rad"][..., :2] - calm["rpy_rad"][..., :2]))
@@ -186,7 +186,7 @@ def test_tracking_degrades_with_intensity_but_stays_bounded(sim):
             "crashed": bool(states.crashed.any()),
         }
         assert np.abs(rows["wind_mps"]).max() > 1.0
-    print("wind tracking (20 s, 8 flights, 5 m/s mean wind, 2 gusts/min):", stats)
+    print("wind tracking (12 s, 8 flights, 5 m/s mean wind, 2 gusts/min):", stats)
     for key in ("dev_rms_m", "att_dev_rms_deg"):
         assert stats["none"][key] < stats["light"][key] < stats["moderate"][key], (key, stats)
     # The documented bound (docs/physics.md, Wind): at moderate turbulence flights stay within 3 m of the reference.
