@@ -53,15 +53,23 @@ def device_name() -> str:
 
 
 class _SavedRegion:
-    """The part of a Region the physics benches use, from a heightfield saved with --save-heightfield."""
+    """The part of a Region the benches use, from a heightfield saved with --save-heightfield: its
+    grid, and for the renderer a random texture of the default orthophoto's size and grid (the
+    renderer's cost does not depend on the texture's content, and the orthophoto is too large to carry)."""
 
     def __init__(self, path: Path):
-        from rfodg_jax.core.heightfield import Heightfield
+        from rfodg_jax.core.heightfield import make_heightfield
 
         z = np.load(path)
-        fields = {f.name for f in dataclasses.fields(Heightfield)}
-        arrays = {k: jnp.asarray(z[k]) for k in z.files if k in fields and k != "surface"}
-        self._hf = Heightfield(**arrays)
+        self._hf = make_heightfield(*(z[k] for k in ("z_m", "x0_m", "y0_m", "dx_m", "dy_m")))
+        if "ortho_grid" in z.files:
+            x_left, y_top, res, h, w = (float(v) for v in z["ortho_grid"])
+            self.ortho_grid = dataclasses.make_dataclass("G", ["x_left_m", "y_top_m", "res_m"])(x_left, y_top, res)
+            self._ortho_shape = (int(h), int(w), 3)
+
+    @functools.cached_property
+    def ortho_rgb(self):
+        return np.random.default_rng(0).integers(0, 256, self._ortho_shape, dtype=np.uint8)
 
     def heightfield(self):
         return self._hf
@@ -603,7 +611,9 @@ def main():
     if a.save_heightfield is not None:
         hf = region.heightfield()
         leaves = {f.name: np.asarray(getattr(hf, f.name)) for f in dataclasses.fields(hf) if f.name != "surface"}
-        np.savez(a.save_heightfield, **leaves)
+        g = region.ortho_grid
+        leaves["ortho_grid"] = np.array([g.x_left_m, g.y_top_m, g.res_m, g.ny, g.nx], np.float64)
+        np.savez_compressed(a.save_heightfield, **{k: v for k, v in leaves.items() if k != "cells_m"})
         return
     a.json.parent.mkdir(parents=True, exist_ok=True)
 

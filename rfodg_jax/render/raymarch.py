@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -162,6 +161,8 @@ def pixel_rays(width: int, height: int, K, D) -> np.ndarray:
     K = np.asarray(K, np.float64).reshape(3, 3)
     D = np.asarray(D, np.float64)
     if np.any(D != 0):
+        import cv2  # only for a distorted lens: the renderer itself needs no OpenCV (GPU hosts without it)
+
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
         xy = cv2.undistortPoints(pts, K, D, criteria=crit)[:, 0, :]
     else:
