@@ -157,3 +157,26 @@ def _overrides(m):
         "terrain.ortho_resolution_m=10",
         "trajectory.margin_m=300",
     ]
+
+
+def test_the_evaluation_scores_both_layers(dsm_job, tmp_path):
+    """rfodg-evaluate on the DSM dataset: the LiDAR profile against the DSM it saw and against the
+    bare earth, surface_elevation against the source DSM, every consistency check passing."""
+    from rfodg_jax.evaluation.run import evaluate
+
+    res = evaluate(
+        dsm_job["out"],
+        {
+            "out": str(tmp_path / "eval"),
+            "sift": {"frames_per_flight": 0},
+            "plots": {"enabled": False},
+            "progress": False,
+        },
+    )
+    agg = res["metrics"]["aggregate"]
+    assert res["failed"] == []
+    assert agg["elevation_measured_vs_dsm_rmse_m"]["max"] < 1.0
+    assert agg["elevation_measured_rmse_m"]["min"] > CANOPY_M - 2.0  # the canopy, seen against the bare earth
+    assert agg["elevation_truth_rmse_m"]["max"] < 0.01 and agg["elevation_surface_truth_rmse_m"]["max"] < 0.01
+    report = (tmp_path / "eval" / "report.md").read_text()
+    assert "AMSL − LiDAR vs DSM" in report and "surface_elevation vs DSM" in report
