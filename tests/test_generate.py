@@ -181,16 +181,17 @@ def test_rerun_resumes_and_refuses_a_different_dataset(dataset, tmp_path):
 
 def test_crashed_flights_are_flagged_in_manifest_and_rows(tmp_path, default_region):
     # A touch tolerance larger than the clearance makes every flight touch on its first step.
+    # (4 flights: the tiny job's batch shape, so its compiled programs serve; the tolerance is a leaf.)
     out = tmp_path / "crash"
-    generate(cfg(*TINY, "trajectory.num_flights=2", "physics.touch_tolerance_m=500", f"output.dir={out}"))
+    generate(cfg(*TINY, "trajectory.num_flights=4", "physics.touch_tolerance_m=500", f"output.dir={out}"))
     m = json.loads((out / "manifest.json").read_text())
-    assert m["summary"]["crashed_flights"] == 2
+    assert m["summary"]["crashed_flights"] == 4
     for f in m["flights"]:
         assert f["crashed"] is True and f["crash_time_s"] == pytest.approx(0.005) and len(f["crash_position"]) == 3
     t = pq.read_table(out / "shards" / "part-00000.parquet")
     crashed = t["crashed"].to_numpy()
     assert not crashed[0] and crashed[1:601].all()  # row 0 is the start; from the first step on
-    assert t.num_rows == 2 * 601  # nothing dropped
+    assert t.num_rows == 4 * 601  # nothing dropped
 
 
 def _assert_nothing_written(out):

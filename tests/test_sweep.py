@@ -66,7 +66,6 @@ def check_sweep(root, n_jobs):
     return index, manifests
 
 
-@pytest.mark.slow
 def test_joblib_sweep_writes_one_indexed_dataset_per_job(tmp_path):
     root, r = sweep(tmp_path, "hydra/launcher=local", "hydra.launcher.n_jobs=2", "seed=0,1")
     index, manifests = check_sweep(root, 2)

@@ -51,7 +51,6 @@ def test_wheel_ships_the_configuration(wheel):
     assert not any(n.startswith(("conf/", "tests/")) for n in names)
 
 
-@pytest.mark.slow
 def test_wheel_installed_in_a_fresh_venv_runs_a_job_outside_the_checkout(wheel, tmp_path):
     env_dir = tmp_path / "venv"
     venv.EnvBuilder(system_site_packages=True, with_pip=True).create(env_dir)
