@@ -1,0 +1,137 @@
+"""Running a baseline localizer over a dataset's flights and writing its estimates as CSV, in the
+columns ``rfodg-score`` reads: ``flight_id, timestamp, x, y, z`` (world frame, m) and the
+covariance ``cov_xx, cov_xy, cov_xz, cov_yy, cov_yz, cov_zz`` (m²)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from rfodg_jax.dataset.atomic import atomic_path
+from rfodg_jax.dataset.reader import Dataset
+from rfodg_jax.localizers import trn, visual
+from rfodg_jax.terrain.world_frame import WorldFrame
+
+COLUMNS = ("flight_id", "timestamp", "x", "y", "z", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
+
+
+def _surface(ds: Dataset):
+    from rfodg_jax.evaluation.geometry import world_heightfield
+
+    reg = ds.manifest["region"]
+    return world_heightfield(ds.root / (reg.get("dsm") or reg["dem"]))
+
+
+def run_trn(root, out_csv, t_cut_s: float = 0.0, cfg: trn.TrnConfig = trn.TrnConfig(), batch: int = 64) -> dict:
+    """The TRN particle filter on every flight of the dataset at ``root`` from ``t_cut_s`` on;
+    writes ``out_csv`` and returns {"flights", "estimates", "wall_s", "samples_per_s"}."""
+    ds = Dataset(root)
+    frame = WorldFrame.from_dict(ds.manifest["world_frame"])
+    hf = _surface(ds)
+    baro_sigma = float(ds.manifest["sensors"]["baro"].get("altitude_noise_sigma_m", 0.1))
+    items, ids = [], []
+    for fid, a in ds.iter_flights():
+        i = trn.flight_inputs(a, ds.manifest, frame, t_cut_s)
+        if i is not None:
+            items.append(i)
+            ids.append(fid)
+    parts = []
+    t0 = time.perf_counter()
+    for b0 in range(0, len(items), batch):
+        chunk = items[b0 : b0 + batch]
+        inputs = trn.stack_inputs(chunk)
+        keys = jax.vmap(lambda f: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), f))(np.asarray(ids[b0 : b0 + batch]))
+        mean, cov, _ = (np.asarray(v, np.float64) for v in trn.track_flights(cfg, hf, inputs, keys))
+        for j, it in enumerate(chunk):
+            n = len(it["t_s"])
+            c = cov[j, :n]
+            z0 = np.zeros(n)
+            parts.append(
+                np.column_stack(
+                    [
+                        np.full(n, ids[b0 + j]),
+                        it["t_s"],
+                        mean[j, :n, 0],
+                        mean[j, :n, 1],
+                        it["z_m"],
+                        c[:, 0, 0],
+                        c[:, 0, 1],
+                        z0,
+                        c[:, 1, 1],
+                        z0,
+                        np.full(n, baro_sigma**2),
+                    ]
+                )
+            )
+    wall = time.perf_counter() - t0
+    table = np.concatenate(parts) if parts else np.zeros((0, len(COLUMNS)))
+    write_estimates(out_csv, table)
+    return {"flights": len(ids), "estimates": len(table), "wall_s": wall, "samples_per_s": len(table) / max(wall, 1e-9)}
+
+
+def write_estimates(path, table: np.ndarray) -> Path:
+    """The estimates as CSV (flight_id an integer, the rest %.6f / %.9g), written atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = ["%d", "%.6f", "%.4f", "%.4f", "%.4f"] + ["%.6g"] * 6
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, table, delimiter=",", header=",".join(COLUMNS), comments="", fmt=fmt)
+    return path
+
+
+def run_visual(
+    root, out_csv, t_cut_s: float = 0.0, cfg: visual.VisualConfig = visual.VisualConfig(), batch: int = 16
+) -> dict:
+    """The visual baseline on every flight's frames from ``t_cut_s`` on; writes ``out_csv`` (one row
+    per frame) and returns {"flights", "estimates", "matched", "wall_s", "frames_per_s"}."""
+    ds = Dataset(root)
+    frame = WorldFrame.from_dict(ds.manifest["world_frame"])
+    mapimg, geo = visual.load_map(ds)
+    K = np.asarray(ds.manifest["sensors"]["camera"]["camera_info"]["K"], np.float32).reshape(3, 3)
+    items, ids = [], []
+    for fid, a in ds.iter_flights():
+        i = visual.flight_inputs(ds, a, frame, t_cut_s)
+        if i is not None:
+            items.append(i)
+            ids.append(fid)
+    parts, matched, wall = [], 0, 0.0
+    for b0 in range(0, len(items), batch):
+        chunk = items[b0 : b0 + batch]
+        frames, inputs = visual.stack_inputs(chunk)
+        t0 = time.perf_counter()
+        xy, sig, hit, _ = (np.asarray(v) for v in visual.track_flights(cfg, mapimg, geo, K, frames, inputs))
+        wall += time.perf_counter() - t0
+        for j, it in enumerate(chunk):
+            n = len(it["t_s"])
+            var = sig[j, :n].astype(np.float64) ** 2
+            z0 = np.zeros(n)
+            matched += int(hit[j, :n].sum())
+            parts.append(
+                np.column_stack(
+                    [
+                        np.full(n, ids[b0 + j]),
+                        it["t_s"],
+                        xy[j, :n, 0],
+                        xy[j, :n, 1],
+                        it["z_m"],
+                        var,
+                        z0,
+                        z0,
+                        var,
+                        z0,
+                        z0 + 1.0,
+                    ]
+                )
+            )
+    table = np.concatenate(parts) if parts else np.zeros((0, len(COLUMNS)))
+    write_estimates(out_csv, table)
+    return {
+        "flights": len(ids),
+        "estimates": len(table),
+        "matched": matched,
+        "wall_s": wall,
+        "frames_per_s": len(table) / max(wall, 1e-9),
+    }
