@@ -181,6 +181,17 @@ def cfg(*overrides):
 
 
 @pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, default_region):
+    """The TINY job's dataset (6 flights × 3 s with frames), generated once per session and shared
+    by every module that reads a dataset (treat as read-only: copy it to change it)."""
+    from rfodg_jax.job.generate import generate
+
+    out = tmp_path_factory.mktemp("ds") / "tiny"
+    generate(cfg(*TINY, f"output.dir={out}"))
+    return out
+
+
+@pytest.fixture(scope="session")
 def rendered(tmp_path_factory, default_region):
     """A tiny dataset with frames and depth, generated once per session (treat as read-only)."""
     from rfodg_jax.job.generate import generate

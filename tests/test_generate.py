@@ -23,10 +23,8 @@ def shard_hashes(out):
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory, default_region):
-    out = tmp_path_factory.mktemp("ds") / "tiny"
-    generate(cfg(*TINY, f"output.dir={out}"))
-    return out
+def dataset(tiny_dataset):
+    return tiny_dataset
 
 
 def test_layout_manifest_and_shards_agree(dataset):

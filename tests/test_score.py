@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
-from conftest import REPO, TINY, cfg
+from conftest import REPO
 from scipy.spatial.transform import Rotation
 
 from rfodg_jax.scoring import score
@@ -24,13 +24,9 @@ NO_PLOTS = ["plots.enabled=false"]
 
 
 @pytest.fixture(scope="module")
-def ds_root(tmp_path_factory):
-    """The TINY job (6 flights × 3 s, 4 frames each), generated once for this module."""
-    from rfodg_jax.job.generate import generate
-
-    out = tmp_path_factory.mktemp("score_ds") / "tiny"
-    generate(cfg(*TINY, f"output.dir={out}"))
-    return out
+def ds_root(tiny_dataset):
+    """The TINY job (6 flights × 3 s, 4 frames each), the session's shared dataset (read-only)."""
+    return tiny_dataset
 
 
 @pytest.fixture(scope="module")
