@@ -4,7 +4,9 @@
   true pose and position, and a fixed window of IMU / barometer / LiDAR rows around it, as NumPy.
   PyTorch's ``DataLoader(FrameDataset(path), batch_size=32, num_workers=4)`` batches it as is
   (fixed shapes; windows are NaN-padded at the ends of a flight, with a ``window_valid`` mask).
-  :func:`collate` stacks items the same way without torch.
+  :func:`collate` stacks items the same way without torch. With ``map_crop=MapCrop(...)`` each
+  item also carries a crop of the world-frame orthophoto around the camera — a cross-view pair
+  (:mod:`rfodg_jax.dataset.map_crop` has the conventions: centre, prior, pixels, transform).
 * :func:`sequence_batches` — (batch, time, channels) float32 windows of chosen columns for
   sequence models (inertial odometry, filters), NumPy or JAX.
 """
@@ -17,7 +19,10 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from rfodg_jax.dataset.map_crop import MapCrop, OrthoWindowReader, crop_item
 from rfodg_jax.dataset.reader import Dataset
+
+__all__ = ["IMU", "POSE", "QUAT", "FrameDataset", "MapCrop", "collate", "sequence_batches"]
 
 POSE = ("tx", "ty", "tz")
 QUAT = ("qw", "qx", "qy", "qz")
@@ -25,12 +30,30 @@ IMU = ("linear_acc_x", "linear_acc_y", "linear_acc_z", "angular_vel_x", "angular
 
 
 class FrameDataset:
-    """Frames of a dataset folder; ``window_s`` of rows centred on each frame's row."""
+    """Frames of a dataset folder; ``window_s`` of rows centred on each frame's row.
+
+    ``map_crop`` (a :class:`MapCrop`, or a mapping of its fields) adds ``map_image`` (S, S, 3) uint8,
+    ``map_valid`` (S, S) bool, ``map_center_xy_m`` (2,), ``map_truth_px`` (2,) (col, row; integer
+    at pixel centres), ``map_transform`` (6,) (a, b, c, d, e, f) and ``map_heading_rad``: a window
+    read of ``region/ortho.tif`` (the file is opened lazily, once per worker process)."""
 
     def __init__(
-        self, root, window_s: float = 1.0, depth: bool = False, transform=None, flights=None, cache_flights: int = 8
+        self,
+        root,
+        window_s: float = 1.0,
+        depth: bool = False,
+        transform=None,
+        flights=None,
+        cache_flights: int = 8,
+        map_crop: MapCrop | None = None,
     ):
         self.ds = Dataset(root)
+        self.map_crop = MapCrop.of(map_crop)
+        self.every_n_rows = int(self.ds.manifest["sensors"].get("camera", {}).get("every_n_rows") or 1)
+        if self.map_crop is not None:
+            self._ortho = OrthoWindowReader(self.ds.root / self.ds.manifest["region"]["ortho"])
+            T = np.asarray(self.ds.sensor("camera")["T_base_sensor"], np.float64).reshape(4, 4)
+            self._t_base_cam_m = T[:3, 3]  # the optical centre in base_link (calibration errors are rotations)
         self.depth = depth
         self.transform = transform
         self.half = int(round(window_s * self.ds.row_rate_hz / 2))
@@ -79,6 +102,7 @@ class FrameDataset:
             "image": self.ds.image(a["image_name"][r]),
             "image_name": a["image_name"][r],
             "flight_id": fid,
+            "frame_index": r // self.every_n_rows,
             "timestamp": float(a["timestamp"][r]),
             "position_m": np.array([a[c][r] for c in POSE], np.float64),
             "quat_wxyz": np.array([a[c][r] for c in QUAT], np.float32),
@@ -90,6 +114,10 @@ class FrameDataset:
             "baro_amsl": window(("AMSL",))[:, 0],
             "lidar_range": window(("lidar_range",))[:, 0],
         }
+        if self.map_crop is not None:
+            p = np.array([a[c][r] for c in POSE], np.float64)
+            q = np.array([a[c][r] for c in QUAT], np.float64)
+            item.update(crop_item(self._ortho, self.map_crop, p, q, self._t_base_cam_m, fid, r // self.every_n_rows))
         if self.depth and a.get("depth_name") is not None and a["depth_name"][r] is not None:
             scale = self.ds.manifest["render"]["depth"]["scale_m"]
             d = self.ds.image(a["depth_name"][r]).astype(np.float32) * scale

@@ -13,11 +13,17 @@ while the consumer uses a chunk. Columns carry the dataset's names where they ex
 GPS is still world metres (``gps_x``, ``gps_y``); latitude and longitude need pyproj on the host.
 With a DSM, ``surface_elevation`` and ``terrain_elevation`` are split as in the shards.
 Sensor samples are their indices ``*_k`` (stamp = k / rate_hz).
+
+``stream(cfg, map_crop=MapCrop(...))`` also gives each frame row a crop of the orthophoto around
+the camera, sampled on the device from the renderer's texture (:func:`map_crops`) with the
+geometry, prior draws and filtering of :mod:`rfodg_jax.dataset.map_crop`, so the crops equal
+:class:`rfodg_jax.dataset.loaders.FrameDataset`'s for the same frames to rounding.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Iterator
 
 import jax
@@ -26,6 +32,7 @@ import numpy as np
 
 from rfodg_jax.core import sharding
 from rfodg_jax.core.heightfield import height_at
+from rfodg_jax.dataset import map_crop as mc
 from rfodg_jax.dataset.columns import rows_to_columns
 from rfodg_jax.flights import placement
 from rfodg_jax.job.batches import batch_chunks, batch_slice, batches, physics_of
@@ -46,11 +53,60 @@ class Chunk:
     frame_rows: np.ndarray  # (F,) rows of this chunk that carry a frame
     frames: jax.Array | None  # (F, B, H, W, 3) uint8; frames of padding or crashed rows are rendered too
     depth: jax.Array | None  # (F, B, H, W) uint16 z-depth in render.depth_scale_m (0: none), with render.depth
+    # with map_crop (conventions: rfodg_jax/dataset/map_crop.py), on the device, None without:
+    map_crops: jax.Array | None = None  # (F, B, S, S, 3) uint8 orthophoto crops, 0 off the map
+    map_valid: jax.Array | None = None  # (F, B, S, S) bool: the crop pixel's centre is on the map
+    map_truth_px: jax.Array | None = None  # (F, B, 2) float32 (col, row) of the camera, integer at pixel centres
+    map_center_xy_m: jax.Array | None = None  # (F, B, 2) float32 world x, y of the crop's centre
+    map_transform: jax.Array | None = None  # (F, B, 6) float32 (a, b, c, d, e, f): x = a·(col+½) + b·(row+½) + c
+    map_heading_rad: jax.Array | None = None  # (F, B) float32 heading (body x on the ground, from east, CCW)
 
 
-def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
+@functools.partial(jax.jit, static_argnames=("size_px", "gsd_m", "orientation", "batch_size"))
+def map_crops(
+    tex: texture.Texture, p_w_m, q_wxyz, t_base_cam_m, offset_m, lod, size_px, gsd_m, orientation, batch_size=1
+):
+    """Orthophoto crops around N cameras, on the device: base_link poses p_w_m (N, 3), q_wxyz (N, 4)
+    (world, body→world), the optical centre t_base_cam_m (3,) in base_link, prior offsets
+    offset_m (N, 2) (:func:`rfodg_jax.dataset.map_crop.prior_offsets_m`), mip level ``lod``
+    (log2(gsd_m / texture res)). Each crop pixel centre is sampled with
+    :func:`rfodg_jax.render.texture.sample_rgb_trilinear` (bilinear on level 0 where lod ≤ 0);
+    ``batch_size`` crops side by side at a time (``lax.map``). Returns {map_crops (N, S, S, 3) uint8,
+    map_valid (N, S, S), map_truth_px (N, 2), map_center_xy_m (N, 2), map_transform (N, 6),
+    map_heading_rad (N,)}."""
+    p = jnp.asarray(p_w_m, jnp.float32)
+    truth, heading = mc.camera_xy_heading(p, jnp.asarray(q_wxyz, jnp.float32), t_base_cam_m, xp=jnp)
+    center = truth + offset_m
+    args = (size_px, gsd_m, orientation)
+    _, h, w = tex.levels[0]
+
+    def one(a):
+        c, hd = a
+        xy = mc.pixel_centres_xy_m(c, hd, *args, xp=jnp)  # (S, S, 2)
+        a_u = (xy[..., 0] - tex.x_left_m) / tex.res_m
+        a_v = (tex.y_top_m - xy[..., 1]) / tex.res_m
+        valid = (a_u >= 0) & (a_u < w) & (a_v >= 0) & (a_v < h)
+        sample = lambda x, y: texture.sample_rgb_trilinear(tex, x, y, lod)
+        rgb = jax.vmap(jax.vmap(sample))(xy[..., 0], xy[..., 1]) * 255.0
+        rgb = jnp.floor(jnp.clip(rgb, 0.0, 255.0) + 0.5).astype(jnp.uint8)
+        return jnp.where(valid[..., None], rgb, jnp.uint8(0)), valid
+
+    img, valid = jax.lax.map(one, (center, heading), batch_size=max(1, min(batch_size, p.shape[0])))
+    return {
+        "map_crops": img,
+        "map_valid": valid,
+        "map_truth_px": mc.world_to_crop_px(truth, center, heading, *args, xp=jnp),
+        "map_center_xy_m": center,
+        "map_transform": mc.crop_transform(center, heading, *args, xp=jnp),
+        "map_heading_rad": heading,
+    }
+
+
+def stream(cfg, frames: bool | None = None, map_crop: mc.MapCrop | None = None) -> Iterator[Chunk]:
     """Yield the job's rows (and frames, unless ``frames`` is False or rendering is off) chunk by
-    chunk, batch by batch, as device arrays."""
+    chunk, batch by batch, as device arrays. ``map_crop`` (a :class:`MapCrop` or a mapping of its
+    fields) adds each frame row's orthophoto crop (``Chunk.map_*``), also with ``frames=False``."""
+    map_crop = mc.MapCrop.of(map_crop)
     s = Settings.from_cfg(cfg)
     job = plan_job(s)
     model, cp = physics_of(s, job.hf)
@@ -67,6 +123,10 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
         cam_err = (
             rollout.draw_hardware(s.variability, keys_all).camera_misalignment_rad if s.variability.enabled else None
         )
+    if map_crop is not None:  # the renderer's texture, or the same one built for the crops alone
+        tex = scene.tex if render else sharding.replicate(texture.texture_of(job.region), mesh)
+        t_cam = jnp.asarray(s.sensors.camera.T_base_optical()[:3, 3], jnp.float32)
+        lod = jnp.float32(mc.level_of_detail(map_crop.gsd_m, float(job.region.ortho_grid.res_m)))
     every = s.sensors.camera.every_n_rows
     job_batches = batches(s)
     B_dev = sharding.round_batch(job_batches[0][1] - job_batches[0][0], mesh)
@@ -79,9 +139,32 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
             if dem_hf is not None:  # as the shards hold them: the DSM under the vehicle, and the DEM
                 cols["surface_elevation"] = cols["terrain_elevation"]
                 cols["terrain_elevation"] = height_at(dem_hf, cols["tx"], cols["ty"])
-            f_rows = frame_rows(s.sensors.camera, r0 + n, row0=r0) if render else np.zeros(0, np.int64)
+            want_rows = render or map_crop is not None
+            f_rows = frame_rows(s.sensors.camera, r0 + n, row0=r0) if want_rows else np.zeros(0, np.int64)
             rgb = depth = None
-            if len(f_rows):
+            crops = {}
+            if len(f_rows) and map_crop is not None:
+                loc = jnp.asarray(f_rows - r0)
+                fid = np.broadcast_to(job.ids[sl][None, :], (len(f_rows), B_dev))
+                off = mc.prior_offsets_m(map_crop.seed, fid, (f_rows // every)[:, None], map_crop.prior_sigma_m)
+                out = map_crops(
+                    tex,
+                    rows["pos_m"][loc].reshape(-1, 3),
+                    rows["quat_wxyz"][loc].reshape(-1, 4),
+                    t_cam,
+                    jnp.asarray(off.reshape(-1, 2), jnp.float32),
+                    lod,
+                    map_crop.size_px,
+                    map_crop.gsd_m,
+                    map_crop.orientation,
+                    # side by side as the renderer's frames, at most 2^24 crop pixels at a time
+                    batch_size=min(
+                        stage.default_vmap_frames(s.vmap_frames, len(f_rows) * B_dev),
+                        max(1, (1 << 24) // map_crop.size_px**2),
+                    ),
+                )
+                crops = {k: v.reshape(len(f_rows), B_dev, *v.shape[1:]) for k, v in out.items()}
+            if len(f_rows) and render:
                 loc = jnp.asarray(f_rows - r0)
                 p = rows["pos_m"][loc].reshape(-1, 3)
                 q = rows["quat_wxyz"][loc].reshape(-1, 4)
@@ -106,4 +189,5 @@ def stream(cfg, frames: bool | None = None) -> Iterator[Chunk]:
                 frame_rows=f_rows,
                 frames=rgb,
                 depth=depth,
+                **crops,
             )
