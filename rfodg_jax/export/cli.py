@@ -1,8 +1,11 @@
-"""``rfodg-export <dataset> format=csv|rosbag|kml [out=DIR] [flights=[0,3]] [storage=mcap|sqlite3]``.
+"""``rfodg-export <dataset> format=csv|rosbag|kml|visloc|colmap|nerf|webdataset|hf [out=DIR] [flights=[0,3]]
+[storage=mcap|sqlite3] [camera_mount=actual|nominal] [shard_size=1000] [window_s=1.0] [map_crop.size_px=...]``.
 
 Hydra-style ``key=value`` overrides after the dataset folder. Output goes to ``<dataset>/export/<format>/``
 unless ``out`` says otherwise: csv → ``flight_NNNNNN.csv``, rosbag → ``flight_NNNNNN/`` rosbag2
-folders, kml → ``flight_NNNNNN.kml``.
+folders, kml → ``flight_NNNNNN.kml``, visloc → UAV-VisLoc's ``NN/`` folders and
+``satellite_coordinates_range.csv``, colmap → ``flight_NNNNNN/{images,sparse/0}``, nerf →
+``flight_NNNNNN/transforms.json``, webdataset and hf → see docs/export.md.
 """
 
 from __future__ import annotations
@@ -16,8 +19,23 @@ from tqdm.auto import tqdm
 from rfodg_jax.core.errors import RfodgError
 from rfodg_jax.dataset.reader import Dataset, DatasetError
 
-DEFAULTS = {"format": None, "out": None, "flights": None, "storage": "mcap", "kml_every_s": 1.0}
-FORMATS = ("csv", "rosbag", "kml")
+DEFAULTS = {
+    "format": None,
+    "out": None,
+    "flights": None,
+    "storage": "mcap",
+    "kml_every_s": 1.0,
+    # colmap, nerf: the camera mount of the poses: actual (each frame's, with the flight's drawn mount
+    # error) or nominal (the manifest's T_base_sensor)
+    "camera_mount": "actual",
+    # webdataset, hf: a map crop per sample (None, or {size_px, gsd_m, orientation, prior_sigma_m}),
+    # samples per shard, the IMU window around each frame (s)
+    "map_crop": None,
+    "shard_size": 1000,
+    "window_s": 1.0,
+}
+FORMATS = ("csv", "rosbag", "kml", "visloc", "colmap", "nerf", "webdataset", "hf")
+WHOLE_DATASET_FORMATS = ("webdataset", "hf")  # written by another module in one call over the flights
 
 
 def run(dataset, overrides) -> Path:
@@ -36,16 +54,43 @@ def run(dataset, overrides) -> Path:
     if missing:
         raise DatasetError(f"{ds.root} has no flight(s) {missing[:5]}")
     out = Path(cfg.out) if cfg.out else ds.root / "export" / cfg.format
-    from rfodg_jax.export import csv, kml, rosbag
+    if cfg.format in WHOLE_DATASET_FORMATS:
+        _whole_dataset_exporter(cfg.format)(ds, out, flights, cfg)
+        return out
+    from rfodg_jax.export import colmap, csv, kml, nerf, rosbag, visloc
 
-    for fid in tqdm(flights, unit="flight", desc=f"export {cfg.format}"):
+    progress = lambda it: tqdm(it, unit="flight", desc=f"export {cfg.format}")
+    if cfg.format == "visloc":
+        visloc.export_visloc(ds, out, flights, progress=progress)
+        return out
+    mount = str(cfg.camera_mount)
+    if cfg.format in ("colmap", "nerf") and mount not in colmap.CAMERA_MOUNTS:
+        raise DatasetError(f"camera_mount must be one of {', '.join(colmap.CAMERA_MOUNTS)}, got {mount!r}")
+    for fid in progress(flights):
         if cfg.format == "csv":
             csv.export_csv(ds, out, [fid])
         elif cfg.format == "kml":
             kml.export_kml(ds, out, [fid], float(cfg.kml_every_s))
+        elif cfg.format == "colmap":
+            colmap.export_colmap(ds, out, [fid], mount)
+        elif cfg.format == "nerf":
+            nerf.export_nerf(ds, out, [fid], mount)
         else:
             rosbag.export_rosbag(ds, out, [fid], str(cfg.storage))
     return out
+
+
+def _whole_dataset_exporter(fmt: str):
+    """``export_<fmt>(ds, out, flights, cfg)`` of ``rfodg_jax.export.<module>``, imported only when asked for,
+    so that the other formats work without it (and without its dependencies)."""
+    module, func = {"webdataset": ("webdataset", "export_webdataset"), "hf": ("hf", "export_hf")}[fmt]
+    import importlib
+
+    try:
+        mod = importlib.import_module(f"rfodg_jax.export.{module}")
+    except ImportError as e:
+        raise DatasetError(f"format={fmt} is not available here: {e}") from None
+    return getattr(mod, func)
 
 
 def main(argv=None) -> int:
