@@ -109,8 +109,7 @@ _OURS = [
     Column(
         "surface_elevation",
         F32,
-        "DSM height under the vehicle, m AMSL: the surface the LiDAR, camera and contact see "
-        "(only with terrain.dsm)",
+        "DSM height under the vehicle, m AMSL: the surface the LiDAR, camera and contact see (only with terrain.dsm)",
     ),
     *_vec(_xyz("gt_angular_vel_"), F32, "omega_radps", ("ground-truth angular velocity, body frame (FLU), rad/s",)),
     *_vec(
