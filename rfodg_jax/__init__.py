@@ -25,13 +25,14 @@ from rfodg_jax.core import schema as _schema
 _schema.register()  # the config groups' structured configs, before any Hydra composition
 
 __version__ = "0.1.0"
-__all__ = ["Dataset", "__version__", "evaluate", "generate", "stream"]
+__all__ = ["Dataset", "__version__", "evaluate", "generate", "score", "stream"]
 
 _LAZY = {
     "generate": ("rfodg_jax.job.generate", "generate"),
     "stream": ("rfodg_jax.job.stream", "stream"),
     "Dataset": ("rfodg_jax.dataset.reader", "Dataset"),
     "evaluate": ("rfodg_jax.evaluation.run", "evaluate"),
+    "score": ("rfodg_jax.scoring.run", "score"),
 }
 
 if TYPE_CHECKING:
