@@ -60,7 +60,8 @@ def _closed_form(vp, V):
     return alpha, (fb[0]) / m
 
 
-@pytest.mark.parametrize("engine", ["rigid_body", "mjx"])
+# the MJX variant compiles its own rollout (slow set); rigid_body flies the same drag model here
+@pytest.mark.parametrize("engine", ["rigid_body", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_steady_flight_drag_balance(sim, engine):
     vp = sim["vehicle"]
     model = None if engine == "mjx" else engines.get("rigid_body").build(vp, sim["hf"], 0.005, False)

@@ -76,3 +76,16 @@ def test_the_visual_chain_registers_frames_to_the_map(flown, tmp_path):
     )
     assert res["flights"] == 4 and res["matched"] >= 0.8 * res["estimates"] > 0
     assert np.median(err) < 2.0 and err.max() < 10.0
+
+
+def test_rfodg_score_reads_what_the_baselines_write(flown, tmp_path):
+    """The TRN estimates file through rfodg-score: its horizontal error statistics equal the ones
+    computed here from the dataset's truth, and its NEES uses the written covariance."""
+    from rfodg_jax.scoring.run import score
+
+    run_trn(flown, tmp_path / "trn.csv", t_cut_s=2.0, cfg=trn.TrnConfig(n_particles=512, seed=2))
+    est = np.loadtxt(tmp_path / "trn.csv", delimiter=",", skiprows=1)
+    err = np.hypot(*(est[:, 2:4] - _truth_at(flown, est)).T)
+    m = score(flown, tmp_path / "trn.csv", [f"out={tmp_path / 'score'}", "plots.enabled=false"])["metrics"]
+    assert m["overall"]["horizontal_error"]["rmse_m"] == pytest.approx(float(np.sqrt(np.mean(err**2))), rel=1e-3)
+    assert m["overall"]["nees"] is not None  # the written covariance was read

@@ -168,6 +168,8 @@ def test_kml_and_csv_waypoint_lists(tmp_path):
         read_mission(tmp_path / "m.txt")
 
 
+# slow set: its own compile (a mission reference over a synthetic region); the PX4 mission job covers the job path
+@pytest.mark.slow
 def test_a_csv_mission_flies_through_the_job(tmp_path, region):
     """Waypoints over the default region, terrain-relative, two randomised flights: the job writes a
     dataset whose rows follow the mission's reference, with frames."""

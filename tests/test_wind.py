@@ -193,6 +193,8 @@ def test_tracking_degrades_with_intensity_but_stays_bounded(sim):
     assert stats["moderate"]["max_m"] < 3.0 and not stats["moderate"]["crashed"], stats
 
 
+# slow set: its own compile (windy step); the wind model is tested without a job above
+@pytest.mark.slow
 def test_windy_job_records_wind_per_flight_and_in_rows(tmp_path, default_region):
     import pyarrow.parquet as pq
 
