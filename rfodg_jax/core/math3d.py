@@ -96,6 +96,22 @@ def rpy_to_matrix(rpy) -> np.ndarray:
     )
 
 
+def quat_to_matrix(q_wxyz) -> np.ndarray:
+    """Host float64 (..., 3, 3) rotations of (..., 4) quaternions (w, x, y, z), renormalised: exactly
+    orthonormal to float64, for data read back from float32 columns (quat_to_rot is the JAX one)."""
+    q = np.asarray(q_wxyz, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
 def rotvec_to_matrix(rotvec) -> np.ndarray:
     """Rotation matrix (float64) of a rotation vector (rad), host side: Rodrigues' formula."""
     v = np.asarray(rotvec, np.float64)

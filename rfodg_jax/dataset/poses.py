@@ -6,16 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from rfodg_jax.core.math3d import quat_to_rot
+from rfodg_jax.core.math3d import quat_to_matrix
 
 
 def rotations(a: dict, rows=None) -> np.ndarray:
     """(n, 3, 3) float64 body→world rotation of each row (of ``rows``, default all) from the
     quaternion columns qw, qx, qy, qz (renormalised: they are stored as float32)."""
     sel = slice(None) if rows is None else rows
-    q = np.stack([a["qw"][sel], a["qx"][sel], a["qy"][sel], a["qz"][sel]]).astype(np.float64)
-    q /= np.linalg.norm(q, axis=0, keepdims=True)
-    return np.moveaxis(np.asarray(quat_to_rot(q)), -1, 0)
+    return quat_to_matrix(np.stack([a["qw"][sel], a["qx"][sel], a["qy"][sel], a["qz"][sel]], -1))
 
 
 def mount(manifest: dict, sensor: str) -> tuple[np.ndarray, np.ndarray]:

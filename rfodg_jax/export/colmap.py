@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rfodg_jax.core.math3d import rotvec_to_matrix
+from rfodg_jax.core.math3d import quat_to_matrix, rotvec_to_matrix
 from rfodg_jax.dataset.atomic import temp_path, write_text_atomic
 from rfodg_jax.dataset.poses import mount
 from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
@@ -64,17 +64,7 @@ def quat_rows_to_R(a: dict, rows) -> np.ndarray:
     """(n, 3, 3) body→world rotations of the rows' quaternion columns qw..qz, in float64 NumPy (the
     stored float32 quaternions renormalised): exactly orthonormal, so that poses survive the formats'
     round trips (R, t ↔ quaternion, −Rᵀt) to 1e-9 m at kilometres."""
-    q = np.stack([a["qw"][rows], a["qx"][rows], a["qy"][rows], a["qz"][rows]], -1).astype(np.float64)
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+    return quat_to_matrix(np.stack([a["qw"][rows], a["qx"][rows], a["qy"][rows], a["qz"][rows]], -1))
 
 
 def frame_poses(ds: Dataset, flight_id: int, which: str = "actual", columns=()) -> dict:

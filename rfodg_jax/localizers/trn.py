@@ -124,35 +124,27 @@ def flight_inputs(a: dict, manifest: dict, frame, t_cut_s: float) -> dict | None
     after ``t_cut_s``; None when the flight has no GPS fix before the cut or no LiDAR sample after it."""
     from rfodg_jax.dataset.poses import mount
     from rfodg_jax.dataset.reader import sample_rows
+    from rfodg_jax.localizers.inputs import attitude, last_fix_xy, velocity_xy
 
     rows = sample_rows(a["lidar_stamp"])
     rows = rows[a["timestamp"][rows] >= t_cut_s - 1e-9]
-    fix = np.flatnonzero((a["timestamp"] < t_cut_s) & np.isfinite(a["latitude"]))
-    if len(rows) == 0 or len(fix) == 0:
+    start = last_fix_xy(a, frame, t_cut_s)
+    if len(rows) == 0 or start is None:
         return None
-    gx, gy = frame.from_wgs84(a["longitude"][fix[-1]], a["latitude"][fix[-1]])
-    q = np.stack([a[c][rows] for c in ("est_qw", "est_qx", "est_qy", "est_qz")], 1).astype(np.float64)
-    if not np.isfinite(q).all():  # no onboard estimate in the dataset: its truth attitude
-        q = np.stack([a[c][rows] for c in ("qw", "qx", "qy", "qz")], 1).astype(np.float64)
-    from rfodg_jax.core.math3d import quat_to_rot
-
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    R = np.moveaxis(np.asarray(quat_to_rot(q.T)), -1, 0)
+    R = attitude(a, rows)
     R_l, t_l = mount(manifest, "lidar")
     beam = R @ (R_l @ np.array([0.0, 0.0, -1.0]))
     r = a["lidar_range"][rows].astype(np.float64)
     lever = R @ t_l
     h = a["AMSL"][rows] + lever[:, 2] + r * beam[:, 2]
     reach = lever[:, :2] + np.nan_to_num(r)[:, None] * beam[:, :2]
-    vel = np.stack([a["est_vel_x"][rows], a["est_vel_y"][rows]], 1).astype(np.float64)
-    if not np.isfinite(vel).all():
-        vel = np.stack([a["vel_x"][rows], a["vel_y"][rows]], 1).astype(np.float64)
+    vel = velocity_xy(a, rows)
     return {
         "t_s": a["timestamp"][rows],
         "h_meas_m": h,
         "reach_xy_m": reach,
         "vel_xy_mps": vel,
-        "start_xy_m": np.array([float(gx), float(gy)]),
+        "start_xy_m": start,
         "z_m": a["AMSL"][rows].astype(np.float64),
     }
 

@@ -141,26 +141,19 @@ def flight_inputs(ds, a: dict, frame, t_cut_s: float) -> dict | None:
     """One flight's inputs at its frames from ``t_cut_s`` on (NumPy; frames read as grey)."""
     import cv2
 
-    from rfodg_jax.core.math3d import quat_to_rot
     from rfodg_jax.dataset.poses import mount
     from rfodg_jax.dataset.reader import named_rows
+    from rfodg_jax.localizers.inputs import attitude, last_fix_xy, velocity_xy
 
     m = ds.manifest
     rows = named_rows(a["image_name"])
     rows = rows[a["timestamp"][rows] >= t_cut_s - 1e-9]
-    fix = np.flatnonzero((a["timestamp"] < t_cut_s) & np.isfinite(a["latitude"]))
-    if len(rows) == 0 or len(fix) == 0:
+    start = last_fix_xy(a, frame, t_cut_s)
+    if len(rows) == 0 or start is None:
         return None
-    gx, gy = frame.from_wgs84(a["longitude"][fix[-1]], a["latitude"][fix[-1]])
-    q = np.stack([a[c][rows] for c in ("est_qw", "est_qx", "est_qy", "est_qz")], 1).astype(np.float64)
-    if not np.isfinite(q).all():
-        q = np.stack([a[c][rows] for c in ("qw", "qx", "qy", "qz")], 1).astype(np.float64)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    R_wb = np.moveaxis(np.asarray(quat_to_rot(q.T)), -1, 0)
+    R_wb = attitude(a, rows)
     R_bc, t_bc = mount(m, "camera")
-    vel = np.stack([a["est_vel_x"][rows], a["est_vel_y"][rows]], 1).astype(np.float64)
-    if not np.isfinite(vel).all():
-        vel = np.stack([a["vel_x"][rows], a["vel_y"][rows]], 1).astype(np.float64)
+    vel = velocity_xy(a, rows)
     # the camera's height above the ground: the LiDAR's last range (vertical component), else NaN
     R_l, t_l = mount(m, "lidar")
     beam_z = (R_wb @ (R_l @ np.array([0.0, 0.0, -1.0])))[:, 2]
@@ -174,7 +167,7 @@ def flight_inputs(ds, a: dict, frame, t_cut_s: float) -> dict | None:
         "vel_xy_mps": vel,
         "t_s": a["timestamp"][rows],
         "z_m": a["AMSL"][rows].astype(np.float64),
-        "start_xy_m": np.array([float(gx), float(gy)]),
+        "start_xy_m": start,
     }
 
 

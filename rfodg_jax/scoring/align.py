@@ -12,6 +12,8 @@ import dataclasses
 
 import numpy as np
 
+from rfodg_jax.core.math3d import quat_to_matrix
+
 
 @dataclasses.dataclass(frozen=True)
 class Alignment:
@@ -97,15 +99,5 @@ def rotation_axis(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rot(q_wxyz: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) body→world rotations of (n, 4) quaternions (w, x, y, z), renormalised."""
-    q = np.asarray(q_wxyz, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+    """(n, 3, 3) body→world rotations of (n, 4) quaternions (w, x, y, z), renormalised (float64)."""
+    return quat_to_matrix(q_wxyz)

@@ -40,7 +40,6 @@ import dataclasses
 import math
 import os
 from collections.abc import Mapping
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -51,6 +50,7 @@ from rasterio.warp import reproject, transform_bounds
 from rasterio.windows import Window
 
 from rfodg_jax.core.errors import ConfigError, TerrainError
+from rfodg_jax.terrain.rasters import open_raster
 
 if TYPE_CHECKING:
     from rfodg_jax.terrain.region import WorldGrid
@@ -270,27 +270,7 @@ class OrthoImage:
 
 def _open(path):
     """Open a raster and refuse what cannot be placed (missing, not a raster, no CRS, rotated)."""
-    p = Path(path)
-    if not p.exists():
-        raise TerrainError(f"orthophoto file not found: {p}")
-    if not p.is_file():
-        raise TerrainError(f"orthophoto path is not a file: {p}")
-    try:
-        ds = rasterio.open(p, NUM_THREADS="ALL_CPUS")  # GTiff decodes blocks on all cores
-    except rasterio.errors.RasterioIOError as e:
-        raise TerrainError(f"orthophoto file {p} is not a raster rasterio can read: {e}") from None
-    if ds.crs is None:
-        ds.close()
-        raise TerrainError(
-            f"orthophoto file {p} has no coordinate reference system; georeference it first "
-            "(e.g. gdal_edit.py -a_srs EPSG:4326) so it can be placed in the world frame"
-        )
-    if ds.transform.b != 0 or ds.transform.d != 0:
-        ds.close()
-        raise TerrainError(
-            f"orthophoto file {p} has a rotated geotransform, which is not supported; warp it north-up first"
-        )
-    return ds
+    return open_raster(path, "orthophoto")
 
 
 def _same_grid(ds, grid: WorldGrid) -> bool:

@@ -35,6 +35,7 @@ from scipy.ndimage import map_coordinates
 from rfodg_jax.core.errors import TerrainError
 from rfodg_jax.core.heightfield import Heightfield, make_heightfield
 from rfodg_jax.dataset.atomic import atomic_path
+from rfodg_jax.terrain.rasters import open_raster
 from rfodg_jax.terrain.world_frame import WorldFrame, is_transverse_mercator, source_frame_for, world_frame_for
 
 log = logging.getLogger("rfodg_jax")
@@ -128,33 +129,9 @@ class Region:
 # Opening and checking rasters
 
 
-def _open(path, what: str):
-    p = Path(path)
-    if not p.exists():
-        raise TerrainError(f"{what} file not found: {p}")
-    if not p.is_file():
-        raise TerrainError(f"{what} path is not a file: {p}")
-    try:
-        ds = rasterio.open(p, NUM_THREADS="ALL_CPUS")  # GTiff decodes blocks on all cores
-    except rasterio.errors.RasterioIOError as e:
-        raise TerrainError(f"{what} file {p} is not a raster rasterio can read: {e}") from None
-    if ds.crs is None:
-        ds.close()
-        raise TerrainError(
-            f"{what} file {p} has no coordinate reference system; georeference it first "
-            "(e.g. gdal_edit.py -a_srs EPSG:4326) so it can be placed in the world frame"
-        )
-    if ds.transform.b != 0 or ds.transform.d != 0:
-        ds.close()
-        raise TerrainError(
-            f"{what} file {p} has a rotated geotransform, which is not supported; warp it north-up first"
-        )
-    return ds
-
-
 def read_dem_source(path, what: str = "DEM"):
     """Read a single-band elevation GeoTIFF: (heights float32 with NaN holes, crs, transform)."""
-    with _open(path, what) as ds:
+    with open_raster(path, what) as ds:
         if ds.count != 1:
             raise TerrainError(
                 f"{what} file {path} has {ds.count} bands; an elevation model must have exactly one "
