@@ -89,3 +89,13 @@ def test_rfodg_score_reads_what_the_baselines_write(flown, tmp_path):
     m = score(flown, tmp_path / "trn.csv", [f"out={tmp_path / 'score'}", "plots.enabled=false"])["metrics"]
     assert m["overall"]["horizontal_error"]["rmse_m"] == pytest.approx(float(np.sqrt(np.mean(err**2))), rel=1e-3)
     assert m["overall"]["nees"] is not None  # the written covariance was read
+
+
+def test_the_baseline_script_writes_an_estimates_file(flown, tmp_path, capsys):
+    import runpy
+
+    mod = runpy.run_path(str(__import__("conftest").REPO / "scripts" / "baseline.py"))
+    assert mod["main"](["trn", str(flown), "--t-cut", "2", "--particles", "256", "--out", str(tmp_path / "e.csv")]) == 0
+    assert (tmp_path / "e.csv").read_text().splitlines()[0].split(",") == list(COLUMNS)
+    assert mod["main"](["trn", str(tmp_path / "nothing_here")]) == 2
+    assert "baseline: error:" in capsys.readouterr().err
