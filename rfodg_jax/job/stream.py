@@ -102,6 +102,47 @@ def map_crops(
     }
 
 
+def _chunk_crops(s, map_crop, tex, t_cam, lod, ids, rows, loc_rows, frame_idx) -> dict:
+    """The map crops (``Chunk.map_*``, each (F, B, ...)) of a chunk's frame rows ``loc_rows``
+    (indices into the chunk) of the batch's flights ``ids``; frame_idx: their frame numbers."""
+    F, B = len(loc_rows), len(ids)
+    loc = jnp.asarray(loc_rows)
+    fid = np.broadcast_to(np.asarray(ids)[None, :], (F, B))
+    off = mc.prior_offsets_m(map_crop.seed, fid, np.asarray(frame_idx)[:, None], map_crop.prior_sigma_m)
+    out = map_crops(
+        tex,
+        rows["pos_m"][loc].reshape(-1, 3),
+        rows["quat_wxyz"][loc].reshape(-1, 4),
+        t_cam,
+        jnp.asarray(off.reshape(-1, 2), jnp.float32),
+        lod,
+        map_crop.size_px,
+        map_crop.gsd_m,
+        map_crop.orientation,
+        # side by side as the renderer's frames, at most 2^24 crop pixels at a time
+        batch_size=min(stage.default_vmap_frames(s.vmap_frames, F * B), max(1, (1 << 24) // map_crop.size_px**2)),
+    )
+    return {k: v.reshape(F, B, *v.shape[1:]) for k, v in out.items()}
+
+
+def _chunk_frames(s, scene, cam, keys, looks, cam_err, rows, loc_rows, frame_idx):
+    """(rgb (F, B, H, W, 3), depth (F, B, H, W) or None) of a chunk's frame rows ``loc_rows``, rendered
+    as the disk job renders them (the batch's keys, appearances and camera mount errors)."""
+    F, B = len(loc_rows), keys.shape[0]
+    loc = jnp.asarray(loc_rows)
+    p = rows["pos_m"][loc].reshape(-1, 3)
+    q = rows["quat_wxyz"][loc].reshape(-1, 4)
+    if cam_err is not None:
+        p, q = raymarch.misaligned_poses(cam, p, q, jnp.tile(cam_err, (F, 1)))
+    fk = stage.frame_keys(jnp.tile(keys, (F, 1)), jnp.repeat(jnp.asarray(frame_idx, jnp.int32), B))
+    lk = jax.tree_util.tree_map(lambda v: jnp.tile(v, F), looks)
+    out = raymarch.render_frames(
+        s.render, scene, cam, p, q, lk, fk, vmap_frames=stage.default_vmap_frames(s.vmap_frames, p.shape[0])
+    )
+    rgb = out["rgb"].reshape(F, B, *out["rgb"].shape[1:])
+    return rgb, (out["depth"].reshape(F, B, *rgb.shape[2:4]) if s.render.depth else None)
+
+
 def stream(cfg, frames: bool | None = None, map_crop: mc.MapCrop | None = None) -> Iterator[Chunk]:
     """Yield the job's rows (and frames, unless ``frames`` is False or rendering is off) chunk by
     chunk, batch by batch, as device arrays. ``map_crop`` (a :class:`MapCrop` or a mapping of its
@@ -144,42 +185,11 @@ def stream(cfg, frames: bool | None = None, map_crop: mc.MapCrop | None = None) 
             rgb = depth = None
             crops = {}
             if len(f_rows) and map_crop is not None:
-                loc = jnp.asarray(f_rows - r0)
-                fid = np.broadcast_to(job.ids[sl][None, :], (len(f_rows), B_dev))
-                off = mc.prior_offsets_m(map_crop.seed, fid, (f_rows // every)[:, None], map_crop.prior_sigma_m)
-                out = map_crops(
-                    tex,
-                    rows["pos_m"][loc].reshape(-1, 3),
-                    rows["quat_wxyz"][loc].reshape(-1, 4),
-                    t_cam,
-                    jnp.asarray(off.reshape(-1, 2), jnp.float32),
-                    lod,
-                    map_crop.size_px,
-                    map_crop.gsd_m,
-                    map_crop.orientation,
-                    # side by side as the renderer's frames, at most 2^24 crop pixels at a time
-                    batch_size=min(
-                        stage.default_vmap_frames(s.vmap_frames, len(f_rows) * B_dev),
-                        max(1, (1 << 24) // map_crop.size_px**2),
-                    ),
-                )
-                crops = {k: v.reshape(len(f_rows), B_dev, *v.shape[1:]) for k, v in out.items()}
+                crops = _chunk_crops(s, map_crop, tex, t_cam, lod, job.ids[sl], rows, f_rows - r0, f_rows // every)
             if len(f_rows) and render:
-                loc = jnp.asarray(f_rows - r0)
-                p = rows["pos_m"][loc].reshape(-1, 3)
-                q = rows["quat_wxyz"][loc].reshape(-1, 4)
-                if cam_err is not None:
-                    p, q = raymarch.misaligned_poses(cam, p, q, jnp.tile(cam_err[jnp.asarray(sl)], (len(f_rows), 1)))
-                fk = stage.frame_keys(
-                    jnp.tile(keys, (len(f_rows), 1)), jnp.repeat(jnp.asarray(f_rows // every, jnp.int32), B_dev)
-                )
-                lk = jax.tree_util.tree_map(lambda v: jnp.tile(v[jnp.asarray(sl)], len(f_rows)), looks_all)
-                out = raymarch.render_frames(
-                    s.render, scene, cam, p, q, lk, fk, vmap_frames=stage.default_vmap_frames(s.vmap_frames, p.shape[0])
-                )
-                rgb = out["rgb"].reshape(len(f_rows), B_dev, *out["rgb"].shape[1:])
-                if s.render.depth:
-                    depth = out["depth"].reshape(len(f_rows), B_dev, *rgb.shape[2:4])
+                looks = jax.tree_util.tree_map(lambda v: v[jnp.asarray(sl)], looks_all)
+                err = None if cam_err is None else cam_err[jnp.asarray(sl)]
+                rgb, depth = _chunk_frames(s, scene, cam, keys, looks, err, rows, f_rows - r0, f_rows // every)
             yield Chunk(
                 flight_ids=job.ids[sl],
                 valid=np.arange(B_dev) < b1 - b0,

@@ -48,28 +48,23 @@ def run_trn(root, out_csv, t_cut_s: float = 0.0, cfg: trn.TrnConfig = trn.TrnCon
         for j, it in enumerate(chunk):
             n = len(it["t_s"])
             c = cov[j, :n]
-            z0 = np.zeros(n)
-            parts.append(
-                np.column_stack(
-                    [
-                        np.full(n, ids[b0 + j]),
-                        it["t_s"],
-                        mean[j, :n, 0],
-                        mean[j, :n, 1],
-                        it["z_m"],
-                        c[:, 0, 0],
-                        c[:, 0, 1],
-                        z0,
-                        c[:, 1, 1],
-                        z0,
-                        np.full(n, baro_sigma**2),
-                    ]
-                )
-            )
+            parts.append(_rows(ids[b0 + j], it, mean[j, :n], c[:, 0, 0], c[:, 0, 1], c[:, 1, 1], baro_sigma**2))
     wall = time.perf_counter() - t0
     table = np.concatenate(parts) if parts else np.zeros((0, len(COLUMNS)))
     write_estimates(out_csv, table)
     return {"flights": len(ids), "estimates": len(table), "wall_s": wall, "samples_per_s": len(table) / max(wall, 1e-9)}
+
+
+def _rows(flight_id, it: dict, xy, var_x, cov_xy, var_y, var_z) -> np.ndarray:
+    """One flight's estimates table (COLUMNS): its times and baro heights from ``it``, the estimated
+    world x, y (n, 2) and the horizontal covariance and vertical variance (arrays or scalars, m²)."""
+    n = len(it["t_s"])
+    col = lambda v: np.broadcast_to(np.asarray(v, np.float64), (n,))
+    z0 = np.zeros(n)
+    return np.column_stack(
+        [np.full(n, flight_id), it["t_s"], xy[:, 0], xy[:, 1], it["z_m"]]
+        + [col(var_x), col(cov_xy), z0, col(var_y), z0, col(var_z)]
+    )
 
 
 def write_estimates(path, table: np.ndarray) -> Path:
@@ -107,25 +102,8 @@ def run_visual(
         for j, it in enumerate(chunk):
             n = len(it["t_s"])
             var = sig[j, :n].astype(np.float64) ** 2
-            z0 = np.zeros(n)
             matched += int(hit[j, :n].sum())
-            parts.append(
-                np.column_stack(
-                    [
-                        np.full(n, ids[b0 + j]),
-                        it["t_s"],
-                        xy[j, :n, 0],
-                        xy[j, :n, 1],
-                        it["z_m"],
-                        var,
-                        z0,
-                        z0,
-                        var,
-                        z0,
-                        z0 + 1.0,
-                    ]
-                )
-            )
+            parts.append(_rows(ids[b0 + j], it, xy[j, :n], var, 0.0, var, 1.0))
     table = np.concatenate(parts) if parts else np.zeros((0, len(COLUMNS)))
     write_estimates(out_csv, table)
     return {

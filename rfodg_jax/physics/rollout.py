@@ -115,6 +115,47 @@ def _rotor_thrust(model, d):
     return d.act[:4] if model.na else d.ctrl
 
 
+def _crash_check(sc: StepConfig, hf: Heightfield, crashed, new):
+    """(state after the step, touching now, touching for the first time) — and, without terrain
+    contact, a first touch stops the body where it is."""
+    if sc.terrain_contact:
+        # MuJoCo's own contact (of the positions the step started from) or the sphere within the
+        # tolerance of the same triangles at the new positions: a bounce is always flagged
+        touch = contact_touch(new, sc.touch_tolerance_m) | sphere_touch(
+            hf, new.qpos[0:3], sc.collision_radius_m, sc.touch_tolerance_m
+        )
+    else:
+        ground = height_at(hf, new.qpos[0], new.qpos[1])
+        touch = new.qpos[2] - sc.collision_radius_m <= ground + sc.touch_tolerance_m
+    newly = touch & ~crashed
+    if not sc.terrain_contact:
+        new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
+    return new, touch, newly
+
+
+def _row(sc: StepConfig, hf: Heightfield, d, crashed, ref, wind_w, est, sensors, qacc) -> dict:
+    """The row of quantities at t: the truth of the state ``d`` the step started from, the reference,
+    the wind, the onboard estimate (NaN without one) and the sensors' latest samples."""
+    nan = lambda n: jnp.full(n, jnp.nan, jnp.float32)
+    R = quat_to_rot(d.qpos[3:7])
+    return {
+        "pos_m": d.qpos[0:3],
+        "quat_wxyz": d.qpos[3:7],
+        "vel_mps": d.qvel[0:3],  # free joint: linear velocity in the world frame
+        "omega_radps": d.qvel[3:6],  # free joint: angular velocity in the body frame
+        "rpy_rad": euler_zyx(R),
+        "terrain_m": height_at(hf, d.qpos[0], d.qpos[1]),
+        "crashed": crashed,
+        "ref_pos_m": ref.p_m,
+        "wind_mps": wind_w,
+        "est_pos_m": est.p_w if est is not None else nan(3),
+        "est_vel_mps": est.v_w if est is not None else nan(3),
+        "est_quat_wxyz": est.q_wxyz if est is not None else nan(4),
+        "est_pos_std_m": ekf.pos_std_m(est) if est is not None else nan(3),
+        **suite.row(sc.sensors, sensors, d.qpos, d.qvel, qacc),
+    }
+
+
 def flight_step(model, hf: Heightfield, cp: ControllerParams, sc: StepConfig, traj, state: FlightState, step_index):
     """Advance one flight by one physics step from t = step_index · dt.
 
@@ -149,18 +190,7 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sc: StepConfig, tr
     if not terrain_contact:  # nothing holds a crashed body: keep it where it touched
         new = new.replace(qpos=jnp.where(state.crashed, d.qpos, new.qpos), qvel=jnp.where(state.crashed, 0.0, new.qvel))
         qacc = jnp.where(state.crashed, 0.0, qacc)
-    if terrain_contact:
-        # MuJoCo's own contact (of the positions the step started from) or the sphere within the
-        # tolerance of the same triangles at the new positions: a bounce is always flagged
-        touch = contact_touch(new, sc.touch_tolerance_m) | sphere_touch(
-            hf, new.qpos[0:3], sc.collision_radius_m, sc.touch_tolerance_m
-        )
-    else:
-        ground = height_at(hf, new.qpos[0], new.qpos[1])
-        touch = new.qpos[2] - sc.collision_radius_m <= ground + sc.touch_tolerance_m
-    newly = touch & ~state.crashed
-    if not terrain_contact:
-        new = new.replace(qvel=jnp.where(newly, 0.0, new.qvel))
+    new, touch, newly = _crash_check(sc, hf, state.crashed, new)
     crash_time = jnp.where(newly, t + dt, state.crash_time_s)
     sensors = suite.step(
         sc.sensors,
@@ -178,25 +208,7 @@ def flight_step(model, hf: Heightfield, cp: ControllerParams, sc: StepConfig, tr
     new_est = est
     if est is not None:
         new_est = onboard.step(sc.estimator, sc.sensors, sc.physics_rate_hz, hf, est, sensors.channels, step_index)
-    nan = lambda n: jnp.full(n, jnp.nan, jnp.float32)
-
-    R = quat_to_rot(d.qpos[3:7])
-    row = {
-        "pos_m": d.qpos[0:3],
-        "quat_wxyz": d.qpos[3:7],
-        "vel_mps": d.qvel[0:3],  # free joint: linear velocity in the world frame
-        "omega_radps": d.qvel[3:6],  # free joint: angular velocity in the body frame
-        "rpy_rad": euler_zyx(R),
-        "terrain_m": height_at(hf, d.qpos[0], d.qpos[1]),
-        "crashed": state.crashed,
-        "ref_pos_m": ref.p_m,
-        "wind_mps": wind_w,
-        "est_pos_m": est.p_w if est is not None else nan(3),
-        "est_vel_mps": est.v_w if est is not None else nan(3),
-        "est_quat_wxyz": est.q_wxyz if est is not None else nan(4),
-        "est_pos_std_m": ekf.pos_std_m(est) if est is not None else nan(3),
-        **suite.row(sc.sensors, sensors, d.qpos, d.qvel, qacc),
-    }
+    row = _row(sc, hf, d, state.crashed, ref, wind_w, est, sensors, qacc)
     return FlightState(new, state.crashed | touch, crash_time, sensors, new_est, state.hardware, wind_state), row
 
 

@@ -588,6 +588,38 @@ def _stretch(out: np.ndarray, valid: np.ndarray, method: str, cfg: StretchConfig
 # Reading
 
 
+def _read_on_grid(t0: _Tile, bands, grid: WorldGrid, record: dict) -> OrthoImage:
+    """A single 3/4-band uint8 file exactly on the grid, bands 1, 2, 3, no stretch: read as it is."""
+    with _open(t0.path) as ds:
+        try:
+            rgb = np.ascontiguousarray(np.moveaxis(ds.read([1, 2, 3]), 0, -1))
+            if _all_valid(ds, bands):
+                valid = np.ones((grid.ny, grid.nx), bool)
+            else:
+                valid = (ds.read_masks([1, 2, 3]) > 0).all(axis=0)
+        except rasterio.errors.RasterioError as e:
+            raise TerrainError(f"orthophoto file {t0.path} could not be read: {e}") from None
+    coverage = float(valid.mean())
+    if coverage == 0.0:
+        raise TerrainError(f"orthophoto file {t0.path} does not overlap the DEM's region: every pixel is nodata")
+    if coverage < 1.0:
+        rgb[~valid] = 0
+    record.update(
+        stretch={
+            "method": "none",
+            "lo": [0.0] * 3,
+            "hi": [255.0] * 3,
+            "gain": 1.0,
+            "gamma": 1.0,
+            "scale": [[1.0] * 3],
+        },
+        coverage=coverage,
+        tile_coverage=[coverage],
+        on_grid=True,
+    )
+    return OrthoImage(rgb, valid, coverage, str(t0.path) if coverage == 1.0 else None, record)
+
+
 def read_ortho(src: OrthoSource, grid: WorldGrid) -> OrthoImage:
     """Read the orthophoto (one file or a mosaic) onto ``grid`` as 8-bit RGB (see the module docstring).
 
@@ -618,35 +650,7 @@ def read_ortho(src: OrthoSource, grid: WorldGrid) -> OrthoImage:
         and t0.count in (3, 4)
         and all(d == "uint8" for d in t0.dtypes[:3])
     ):
-        # Fast path: the file already is the texture.
-        with _open(t0.path) as ds:
-            try:
-                rgb = np.ascontiguousarray(np.moveaxis(ds.read([1, 2, 3]), 0, -1))
-                if _all_valid(ds, bands):
-                    valid = np.ones((grid.ny, grid.nx), bool)
-                else:
-                    valid = (ds.read_masks([1, 2, 3]) > 0).all(axis=0)
-            except rasterio.errors.RasterioError as e:
-                raise TerrainError(f"orthophoto file {t0.path} could not be read: {e}") from None
-        coverage = float(valid.mean())
-        if coverage == 0.0:
-            raise TerrainError(f"orthophoto file {t0.path} does not overlap the DEM's region: every pixel is nodata")
-        if coverage < 1.0:
-            rgb[~valid] = 0
-        record.update(
-            stretch={
-                "method": "none",
-                "lo": [0.0] * 3,
-                "hi": [255.0] * 3,
-                "gain": 1.0,
-                "gamma": 1.0,
-                "scale": [[1.0] * 3],
-            },
-            coverage=coverage,
-            tile_coverage=[coverage],
-            on_grid=True,
-        )
-        return OrthoImage(rgb, valid, coverage, str(t0.path) if coverage == 1.0 else None, record)
+        return _read_on_grid(t0, bands, grid, record)  # fast path: the file already is the texture
 
     out = np.zeros((3, grid.ny, grid.nx), np.float32)
     valid = np.zeros((grid.ny, grid.nx), bool)
