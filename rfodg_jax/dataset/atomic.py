@@ -4,13 +4,23 @@ Every writer of the project writes to a temporary name beside the target and ren
 target only once the write has finished (a rename within one folder is atomic on POSIX); on an
 error the temporary file is removed. Readers, resumes and the journal can therefore trust any
 file that exists under its final name.
+
+Durability: a rename is atomic but not durable. After a power loss the rename may have reached the
+disk while the file's data had not, leaving an empty "complete" file. So the data is fsync'ed
+before the rename and the folder after it (``durable=True``, the default). Frames, millions of
+small files, skip the per-file fsync and are made durable together by :func:`sync_filesystem`
+before the journal lists them.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
+import functools
 import json
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,22 +33,69 @@ def temp_path(path: Path, keep_suffix: bool = False) -> Path:
     return path.with_name(f"{path.stem}.tmp{path.suffix}" if keep_suffix else f"{path.name}.tmp")
 
 
+def is_temp_name(name: str) -> bool:
+    """Whether a file name is one :func:`temp_path` makes (a write that never finished)."""
+    return name.endswith(".tmp") or ".tmp." in name
+
+
+def fsync_path(path, directory: bool = False) -> None:
+    """Flush a file's (or a folder's entries') data to the disk."""
+    fd = os.open(path, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0))
+    try:
+        os.fsync(fd)
+    except OSError as e:  # some filesystems (and Windows) cannot fsync a folder: the rename is all there is
+        if not directory or e.errno not in (errno.EINVAL, errno.EBADF, errno.EACCES):
+            raise
+    finally:
+        os.close(fd)
+
+
+def sync_filesystem(path) -> None:
+    """Flush every file written on the filesystem holding ``path``: Linux's syncfs(2) (one call for
+    a batch's frames, where an fsync per PNG would cost more than writing it), else sync(2)."""
+    libc = _libc()
+    if libc is not None:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            if libc.syncfs(fd) == 0:
+                return
+        finally:
+            os.close(fd)
+    os.sync()
+
+
+@functools.lru_cache(maxsize=1)
+def _libc():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        lib = ctypes.CDLL(None, use_errno=True)
+        return lib if hasattr(lib, "syncfs") else None
+    except OSError:
+        return None
+
+
 @contextlib.contextmanager
-def atomic_path(path, keep_suffix: bool = False) -> Iterator[Path]:
+def atomic_path(path, keep_suffix: bool = False, durable: bool = True) -> Iterator[Path]:
     """Yield a temporary path to write ``path`` through; renamed onto ``path`` when the block
-    ends normally, removed when it raises."""
+    ends normally, removed when it raises. ``durable``: the data fsync'ed before the rename, the
+    folder after it."""
     path = Path(path)
     tmp = temp_path(path, keep_suffix)
     try:
         yield tmp
+        if durable:
+            fsync_path(tmp)
         os.replace(tmp, path)
+        if durable:
+            fsync_path(path.parent, directory=True)
     finally:
         if tmp.exists():
             tmp.unlink()
 
 
-def write_bytes_atomic(path, data: bytes) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+def write_bytes_atomic(path, data: bytes, durable: bool = True) -> None:
+    with atomic_path(path, durable=durable) as tmp, open(tmp, "wb") as f:
         f.write(data)
 
 

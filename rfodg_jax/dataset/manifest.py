@@ -14,8 +14,14 @@ from rfodg_jax.core import prng
 from rfodg_jax.flights.parametric import KIND_NAMES
 
 FORMAT_VERSION = "1.0"
-# Settings that say where and how a dataset is written, not what it contains.
-_NOT_CONTENT = {"output": {"dir", "overwrite", "progress", "sweep_flight_id_stride", "shard_workers"}}
+# Settings that say where a dataset is written, how fast, in how much memory: not what it contains.
+# A rerun with other values of these resumes the same dataset (docs/dataset.md, "Identity").
+NOT_CONTENT = {
+    "output": {"dir", "overwrite", "progress", "sweep_flight_id_stride", "shard_workers"},
+    "physics": {"batch_size", "chunk_s", "shard"},
+    "render": {"batch_frames", "vmap_frames", "png_workers"},
+    "terrain": {"cache_dir", "allow_remote"},
+}
 _NOT_CONTENT_GROUPS = {"evaluate"}  # how a dataset is evaluated afterwards
 
 
@@ -43,17 +49,24 @@ def content_config(cfg: dict) -> dict:
     out = json.loads(json.dumps(cfg))
     for group in _NOT_CONTENT_GROUPS:
         out.pop(group, None)
-    for group, keys in _NOT_CONTENT.items():
+    for group, keys in NOT_CONTENT.items():
         for k in keys:
             out.get(group, {}).pop(k, None)
     return out
 
 
-def fingerprint(cfg: dict) -> str:
-    """sha256 of the content-defining config and the engine version: equal fingerprints mean
-    the same rows."""
+def fingerprint(cfg: dict, inputs: dict | None = None) -> str:
+    """sha256 of the content-defining config, the input files' content (``inputs``: {role: [sha256
+    of each file]}), the engine version and the data-format version: equal fingerprints mean the
+    same rows and frames."""
     blob = json.dumps(
-        {"config": content_config(cfg), "version": rfodg_jax.__version__, "format": FORMAT_VERSION}, sort_keys=True
+        {
+            "config": content_config(cfg),
+            "inputs": inputs or {},
+            "version": rfodg_jax.__version__,
+            "format": FORMAT_VERSION,
+        },
+        sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()
 

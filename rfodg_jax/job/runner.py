@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from rfodg_jax.core import sharding
 from rfodg_jax.dataset import columns as cols
-from rfodg_jax.dataset.atomic import write_json_atomic
+from rfodg_jax.dataset.atomic import sync_filesystem, write_json_atomic
 from rfodg_jax.dataset.spool import BatchSpool
 from rfodg_jax.job import assemble
 from rfodg_jax.job.batches import batch_chunks, batches, physics_of
@@ -211,6 +211,8 @@ class BatchRunner:
             spool.close()
         self._flights_done(b1 - b0)
         self.manifest["shards"] = self.shard_records()
+        if self.render_stage is not None:
+            sync_filesystem(self.out)  # the batch's frames on the disk before the journal lists them
         write_json_atomic(self.out / "manifest.json", self.manifest)  # journal: a rerun resumes from here
 
     def _write_shard(self, spool, b0, f0, f1, name, crash_t, plan) -> dict:

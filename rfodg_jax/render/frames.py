@@ -3,7 +3,9 @@
 OpenCV releases the GIL while it encodes, so a thread pool keeps every core encoding while the
 main thread goes on feeding the device. The number of frames waiting is bounded, so host memory
 is too. A frame is encoded to memory, written to a temporary name beside its final one and
-renamed, so a reader (or a killed run) never sees a truncated PNG.
+renamed, so a reader (or a killed run) never sees a truncated PNG. Frames are not fsync'ed one by
+one (that would cost more than encoding them): the job makes a batch's frames durable together
+(:func:`rfodg_jax.dataset.atomic.sync_filesystem`) before its journal lists them.
 """
 
 from __future__ import annotations
@@ -27,9 +29,9 @@ def write_png_atomic(path: Path, image: np.ndarray, compression: int = 1) -> Non
     if not ok:
         raise OutputError(f"OpenCV could not encode {path}")
     try:
-        write_bytes_atomic(path, buf.tobytes())
+        write_bytes_atomic(path, buf.tobytes(), durable=False)
     except OSError as e:
-        raise OutputError(f"cannot write frame {path}: {e.strerror or e}") from None
+        raise OutputError(f"cannot write frame {path}: {e.strerror or e}") from e
 
 
 class FrameWriter:

@@ -1,0 +1,106 @@
+"""The job's size, estimated from the plan before anything is written: rows, frames, the row spool
+and the disk the dataset needs, against the disk that is free. A job that cannot fit is refused
+with the numbers, instead of failing hours in (or, with a sparse memory-mapped spool, never).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from rfodg_jax.core.errors import OutputError
+from rfodg_jax.dataset import columns as cols
+from rfodg_jax.job.batches import batches
+from rfodg_jax.sensors.camera import frame_rows
+
+# Measured on this project's shards and frames (docs/performance.md): sensor noise leaves Parquet
+# little to compress, so a row takes about its raw size (236 B on disk for 221 B raw with zstd); an
+# RGB PNG of rendered terrain at compression 1 about its raw size, a 16-bit depth PNG about a third.
+SHARD_BYTES_PER_RAW_BYTE = 1.1
+RGB_PNG_BYTES_PER_PIXEL = 3.0
+DEPTH_PNG_BYTES_PER_PIXEL = 1.0
+REGION_BYTES_MARGIN = 1.5  # the region files (DEM, DSM, orthophoto copies, overview) beside their arrays
+# Headroom kept free on the disk: estimates are estimates, and other writers share the disk.
+FREE_MARGIN = 1.05
+
+
+@dataclasses.dataclass(frozen=True)
+class SizeEstimate:
+    rows: int
+    frames: int  # RGB frames (depth frames beside them when render.depth)
+    spool_bytes: int  # the row spools of the two batches in flight at once
+    shard_bytes: int
+    frame_bytes: int
+    region_bytes: int
+    free_bytes: int | None  # on the disk that holds output.dir (None: unknown)
+
+    @property
+    def needed_bytes(self) -> int:
+        return self.spool_bytes + self.shard_bytes + self.frame_bytes + self.region_bytes
+
+    def record(self) -> dict:
+        """The manifest's ``size_estimate``."""
+        return {**dataclasses.asdict(self), "needed_bytes": self.needed_bytes}
+
+    def line(self) -> str:
+        free = "unknown" if self.free_bytes is None else gb(self.free_bytes)
+        return (
+            f"{self.rows:,} rows, {self.frames:,} frames: about {gb(self.shard_bytes)} of shards, "
+            f"{gb(self.frame_bytes)} of frames, {gb(self.region_bytes)} of region files and a "
+            f"{gb(self.spool_bytes)} row spool while it runs; {free} free"
+        )
+
+
+def gb(n: float) -> str:
+    return f"{n / 1e9:.3g} GB"
+
+
+def estimate(s, job, done_rows: int = 0) -> SizeEstimate:
+    """The job's size (``s``: Settings, ``job``: JobPlan); ``done_rows``: rows a resumed run already
+    has on disk, with their frames (what is left to write shrinks by that share)."""
+    n_rows = np.asarray(job.n_rows, np.int64)
+    row_bytes = sum(np.dtype(d).itemsize for d in cols.SPOOL_DTYPES.values())
+    # Two batches are in flight (one simulating, one being written); each spools its longest flight.
+    spans = sorted((b1 - b0) * int(n_rows[b0:b1].max()) for b0, b1 in batches(s))
+    spool = row_bytes * sum(spans[-2:])
+    rows = int(n_rows.sum())
+    frames = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in n_rows)) if s.rendering else 0
+    left = 1.0 - min(done_rows / max(rows, 1), 1.0)
+    px = s.sensors.camera.width * s.sensors.camera.height
+    per_frame = RGB_PNG_BYTES_PER_PIXEL + (DEPTH_PNG_BYTES_PER_PIXEL if s.render.depth else 0.0)
+    region = job.region
+    arrays = region.dem_m.nbytes * (2 if region.dsm_m is not None else 1) + region.ortho_rgb.nbytes
+    return SizeEstimate(
+        rows=rows,
+        frames=frames,
+        spool_bytes=int(spool),
+        shard_bytes=int(left * rows * row_bytes * SHARD_BYTES_PER_RAW_BYTE),
+        frame_bytes=int(left * frames * px * per_frame),
+        region_bytes=int(arrays * REGION_BYTES_MARGIN),
+        free_bytes=free_bytes(s.out_dir),
+    )
+
+
+def free_bytes(out: Path) -> int | None:
+    """Bytes free on the disk that holds ``out`` (or would, once created)."""
+    p = Path(out)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        return int(shutil.disk_usage(p).free)
+    except OSError:
+        return None
+
+
+def check_fits(est: SizeEstimate, out: Path) -> None:
+    """Refuse a job whose dataset cannot fit on the disk that holds ``out``."""
+    if est.free_bytes is not None and est.needed_bytes * FREE_MARGIN > est.free_bytes:
+        raise OutputError(
+            f"output.dir {out}: the job needs about {gb(est.needed_bytes)} and the disk has {gb(est.free_bytes)} "
+            f"free ({est.line()}); free space, write elsewhere, or make the job smaller "
+            "(trajectory.num_flights, trajectory.duration_s, sensors.camera.every_n_rows, physics.batch_size "
+            "for the spool)"
+        )

@@ -1,0 +1,247 @@
+"""Fault injection: a real SIGKILL at each stage of a small job with frames, a full disk at each
+kind of write, corrupted and edited inputs, and two runs into one folder. After each, a rerun of
+the same command gives exactly the dataset an uninterrupted run gives, and nothing is left behind.
+
+The killed runs are subprocesses (tests/fault_run.py patches the kill points in from outside, so
+the package has no test hooks); they share one persistent compilation cache. The reruns run here,
+with the same config as the session's ``rendered`` dataset, so they compile nothing new.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import FRAMES, cfg
+
+from rfodg_jax.core.errors import OutputError
+from rfodg_jax.dataset.reader import Dataset, DatasetError
+from rfodg_jax.job.generate import generate
+from rfodg_jax.job.output import LOCK_NAME, OutputLock
+
+HERE = Path(__file__).resolve().parent
+
+
+def files_of(root: Path) -> dict:
+    """{relative path: sha256} of every file of a dataset but the manifest (its timings differ)."""
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "manifest.json"
+    }
+
+
+def leftovers(root: Path) -> list:
+    """What an interrupted run may leave: spool folders, temporary files, the lock file."""
+    return sorted(
+        str(p.relative_to(root))
+        for p in root.rglob("*")
+        if p.name.startswith(".tmp-") or ".tmp" in p.name or p.name == LOCK_NAME
+    )
+
+
+def same_as_uninterrupted(out: Path, reference: Path) -> None:
+    man = json.loads((out / "manifest.json").read_text())
+    ref = json.loads((reference / "manifest.json").read_text())
+    assert man["complete"] is True
+    assert man["shards"] == ref["shards"]
+    assert man["flights"] == ref["flights"]
+    assert files_of(out) == files_of(reference)
+    assert leftovers(out) == []
+
+
+@pytest.fixture(scope="module")
+def xla_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("fault_xla")
+
+
+def killed_run(out: Path, point: str, n: int, xla_cache: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "RFODG_FAULT_XLA_CACHE": str(xla_cache)}
+    r = subprocess.run(
+        [sys.executable, str(HERE / "fault_run.py"), point, str(n), *FRAMES, f"output.dir={out}"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == -9, f"the run was not killed at {point} #{n} (exit {r.returncode}): {r.stderr[-2000:]}"
+    return r
+
+
+# (kill point, call number, what the killed run must have left behind). Each killed run is a fresh
+# process (about 25 s of imports and tracing on a 2-core CPU), so the CI suite kills at the point
+# that leaves the most behind (a spool, a half-written frame, a journal with one batch) and the
+# others are in the slow set (pytest -m slow).
+_slow = pytest.mark.slow
+KILLS = [
+    pytest.param("journal", 1, "no manifest", id="journal", marks=_slow),  # claimed, nothing written yet
+    pytest.param("spool", 2, "spool", id="spool", marks=_slow),  # the first batch half simulated
+    pytest.param("shard", 2, "half shard", id="shard", marks=_slow),  # the second shard half on disk
+    pytest.param("frames", 40, "half frame", id="frames"),  # the second batch's frames (the first writes 32)
+    pytest.param("complete", 1, "incomplete", id="complete", marks=_slow),  # all written but the final manifest
+]
+
+
+@pytest.mark.parametrize("point,n,left", KILLS)
+def test_kill_9_then_rerun_is_the_uninterrupted_dataset(point, n, left, rendered, tmp_path, xla_cache):
+    out = tmp_path / "ds"
+    killed_run(out, point, n, xla_cache)
+    found = leftovers(out)
+    if left == "no manifest":
+        assert not (out / "manifest.json").exists()
+    else:
+        with pytest.raises(DatasetError, match="incomplete"):
+            Dataset(out)
+    if left == "spool":
+        assert any(f.startswith(".tmp-") for f in found), found
+    if left == "half shard":
+        assert any(f.startswith("shards/") and f.endswith(".tmp") for f in found), found
+    if left == "half frame":
+        assert any(f.startswith("data_recordings/") and ".tmp" in f for f in found), found
+        assert any(f.startswith(".tmp-") for f in found), found  # the batch's spool too
+    assert LOCK_NAME in found  # SIGKILL ran no cleanup: the file stays, but its flock died with the process
+    generate(cfg(*FRAMES, f"output.dir={out}"))
+    same_as_uninterrupted(out, rendered)
+
+
+def _enospc(*_a, **_k):
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def _fail_on(n: int, real):
+    calls = {"n": 0}
+
+    def f(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == n:
+            _enospc()
+        return real(*a, **k)
+
+    return f
+
+
+def test_full_disk_is_one_error_and_the_folder_resumes(rendered, tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    from rfodg_jax.dataset import atomic, spool
+    from rfodg_jax.render import frames
+
+    out = tmp_path / "ds"
+    cases = [  # a full disk at each kind of write the job makes
+        (pq, "write_table", _fail_on(2, pq.write_table)),  # the second shard
+        (frames, "write_bytes_atomic", _fail_on(15, frames.write_bytes_atomic)),  # a frame
+        (spool.os, "posix_fallocate", _fail_on(1, spool.os.posix_fallocate)),  # the row spool
+        (atomic.os, "replace", _fail_on(1, atomic.os.replace)),  # the journal, the first rename
+    ]
+    c = cfg(*FRAMES, f"output.dir={out}")
+    for module, name, patched in cases:
+        with monkeypatch.context() as m:
+            m.setattr(module, name, patched)
+            with pytest.raises(OutputError, match=r"is full.*rerun the same command to resume") as e:
+                generate(c)
+            assert "\n" not in str(e.value)
+        assert leftovers(out) == []  # no spool, no temporary file, the lock released
+    generate(c)
+    same_as_uninterrupted(out, rendered)
+
+
+def test_corrupted_shard_and_truncated_frame_are_redone(rendered, tmp_path):
+    out = tmp_path / "ds"
+    shutil.copytree(rendered, out)
+    shard = out / "shards" / "part-00001.parquet"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    kept = out / "shards" / "part-00000.parquet"
+    stamp = kept.stat().st_mtime_ns
+    generate(cfg(*FRAMES, f"output.dir={out}"))
+    same_as_uninterrupted(out, rendered)
+    assert kept.stat().st_mtime_ns == stamp  # the good batch was not redone
+
+    frame = next(iter(sorted((out / "data_recordings").rglob("frame_*.png"))))
+    frame.write_bytes(frame.read_bytes()[:-300])
+    generate(cfg(*FRAMES, f"output.dir={out}"))
+    same_as_uninterrupted(out, rendered)
+
+
+def test_an_edited_dem_is_a_new_dataset(tmp_path, default_region):
+    """The DEM's content is in the fingerprint: the same path with other heights is refused."""
+    from omegaconf import OmegaConf
+
+    from rfodg_jax.job.manifest import input_digests, job_fingerprint
+    from rfodg_jax.job.settings import Settings
+
+    dem = tmp_path / "dem.tif"
+    shutil.copyfile(default_region[0], dem)
+    c = cfg(*FRAMES, f"terrain.dem={dem}", f"output.dir={tmp_path / 'out'}")
+    s = Settings.from_cfg(c)
+    d = OmegaConf.to_container(c, resolve=True)
+    before = job_fingerprint(s, d, input_digests(s))
+    assert before == job_fingerprint(s, d, input_digests(s))
+    with open(dem, "r+b") as f:  # one byte of the heights changed, same size, same path
+        f.seek(os.path.getsize(dem) // 2)
+        b = f.read(1)
+        f.seek(-1, 1)
+        f.write(bytes([b[0] ^ 0x01]))
+    assert job_fingerprint(s, d, input_digests(s)) != before
+    assert input_digests(s)["dem"][0]["path"] == str(dem)
+
+
+def test_performance_knobs_are_not_identity(rendered, tmp_path):
+    """Batch, chunk and worker sizes change speed, not data: a complete dataset is recognised as
+    complete under other values (and a rerun resumes rather than refuses)."""
+    out = tmp_path / "ds"
+    shutil.copytree(rendered, out)
+    stamp = (out / "manifest.json").stat().st_mtime_ns
+    knobs = ["physics.batch_size=8", "physics.chunk_s=2", "render.png_workers=1", "output.shard_workers=1"]
+    generate(cfg(*FRAMES, *knobs, "render.batch_frames=3", "render.vmap_frames=2", f"output.dir={out}"))
+    assert (out / "manifest.json").stat().st_mtime_ns == stamp  # nothing to do
+
+
+def test_a_second_run_into_the_same_folder_is_refused(rendered, tmp_path):
+    out = tmp_path / "ds"
+    out.mkdir()
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from pathlib import Path; from rfodg_jax.job.output import OutputLock; "
+            "OutputLock(Path(sys.argv[1])).acquire(); print('locked', flush=True); time.sleep(120)",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        t0 = time.time()
+        with pytest.raises(OutputError, match=rf"in use by another run \(pid {holder.pid} on .*started"):
+            generate(cfg(*FRAMES, f"output.dir={out}"))
+        assert time.time() - t0 < 30  # refused at once, before the terrain is loaded
+        assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]  # nothing of the second run
+    finally:
+        holder.kill()
+        holder.wait()
+    generate(cfg(*FRAMES, f"output.dir={out}"))  # the holder died: its flock went with it
+    same_as_uninterrupted(out, rendered)
+
+
+def test_lock_in_this_process_and_its_release(tmp_path):
+    out = tmp_path / "ds"
+    out.mkdir()
+    with OutputLock(out):
+        rec = json.loads((out / LOCK_NAME).read_text())
+        assert rec["pid"] == os.getpid() and rec["host"] and rec["started"]
+        with pytest.raises(OutputError, match="in use by another run"):
+            OutputLock(out).acquire()  # another open file: flock refuses it even in one process
+    assert not (out / LOCK_NAME).exists()
+    with OutputLock(out):  # and it can be taken again
+        pass
