@@ -22,6 +22,7 @@ def main(argv=None) -> int:
     ap.add_argument("--t-cut", type=float, default=10.0, help="GPS cut time, s since each flight's start")
     ap.add_argument("--out", type=Path, default=None, help="estimates CSV (default DATASET/baselines/NAME.csv)")
     ap.add_argument("--particles", type=int, default=2048, help="TRN particles")
+    ap.add_argument("--no-verify", action="store_true", help="skip the shards' sha256 against manifest.json")
     a = ap.parse_args(argv)
     from rfodg_jax.localizers import trn, visual
     from rfodg_jax.localizers.run import run_trn, run_visual
@@ -29,9 +30,9 @@ def main(argv=None) -> int:
     out = a.out or a.dataset / "baselines" / f"{a.baseline}.csv"
     try:
         if a.baseline == "trn":
-            res = run_trn(a.dataset, out, a.t_cut, trn.TrnConfig(n_particles=a.particles))
+            res = run_trn(a.dataset, out, a.t_cut, trn.TrnConfig(n_particles=a.particles), verify=not a.no_verify)
         else:
-            res = run_visual(a.dataset, out, a.t_cut, visual.VisualConfig())
+            res = run_visual(a.dataset, out, a.t_cut, visual.VisualConfig(), verify=not a.no_verify)
     except RfodgError as e:
         print(f"baseline: error: {e}", file=sys.stderr)
         return 2

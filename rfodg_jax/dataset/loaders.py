@@ -9,6 +9,10 @@
   (:mod:`rfodg_jax.dataset.map_crop` has the conventions: centre, prior, pixels, transform).
 * :func:`sequence_batches` — (batch, time, channels) float32 windows of chosen columns for
   sequence models (inertial odometry, filters), NumPy or JAX.
+
+Both read through :class:`rfodg_jax.dataset.reader.Dataset`, so shards are checked against the
+manifest's sha256 before first use and frames are checked to be whole PNGs; ``verify=False``
+skips the sha256 (docs/dataset.md, "Integrity on read").
 """
 
 from __future__ import annotations
@@ -35,7 +39,12 @@ class FrameDataset:
     ``map_crop`` (a :class:`MapCrop`, or a mapping of its fields) adds ``map_image`` (S, S, 3) uint8,
     ``map_valid`` (S, S) bool, ``map_center_xy_m`` (2,), ``map_truth_px`` (2,) (col, row; integer
     at pixel centres), ``map_transform`` (6,) (a, b, c, d, e, f) and ``map_heading_rad``: a window
-    read of ``region/ortho.tif`` (the file is opened lazily, once per worker process)."""
+    read of ``region/ortho.tif`` (the file is opened lazily, once per worker process).
+
+    ``root`` is a dataset folder or an open :class:`Dataset` (whose shard verdicts are then reused);
+    ``verify`` (for a folder) checks each shard's sha256 before it is first read — here, every
+    shard at construction, when the frame index is built, so DataLoader workers inherit the
+    verdicts."""
 
     def __init__(
         self,
@@ -46,12 +55,13 @@ class FrameDataset:
         flights=None,
         cache_flights: int = 8,
         map_crop: MapCrop | None = None,
+        verify: bool = True,
     ):
-        self.ds = Dataset(root)
+        self.ds = root if isinstance(root, Dataset) else Dataset(root, verify=verify)
         self.map_crop = MapCrop.of(map_crop)
         self.every_n_rows = int(self.ds.manifest["sensors"].get("camera", {}).get("every_n_rows") or 1)
         if self.map_crop is not None:
-            self._ortho = OrthoWindowReader(self.ds.root / self.ds.manifest["region"]["ortho"])
+            self._ortho = OrthoWindowReader(self.ds.region_path("ortho"))
             T = np.asarray(self.ds.sensor("camera")["T_base_sensor"], np.float64).reshape(4, 4)
             self._t_base_cam_m = T[:3, 3]  # the optical centre in base_link (calibration errors are rotations)
         self.depth = depth
@@ -62,7 +72,7 @@ class FrameDataset:
         keep = set(flights) if flights is not None else None
         index = []
         for s in self.ds.manifest["shards"]:
-            t = pq.read_table(self.ds.root / s["path"], columns=["flight_id", "image_name"])
+            t = pq.read_table(self.ds.shard_file(s["path"]), columns=["flight_id", "image_name"])
             rows = np.flatnonzero(pc.is_valid(t.column("image_name")).to_numpy(zero_copy_only=False))
             fid = t.column("flight_id").to_numpy()
             starts = {f: int(np.argmax(fid == f)) for f in np.unique(fid)}
@@ -120,7 +130,7 @@ class FrameDataset:
             item.update(crop_item(self._ortho, self.map_crop, p, q, self._t_base_cam_m, fid, r // self.every_n_rows))
         if self.depth and a.get("depth_name") is not None and a["depth_name"][r] is not None:
             scale = self.ds.manifest["render"]["depth"]["scale_m"]
-            d = self.ds.image(a["depth_name"][r]).astype(np.float32) * scale
+            d = self.ds.image(a["depth_name"][r], "depth_name").astype(np.float32) * scale
             d[d == 0] = np.nan
             item["depth_m"] = d
         return self.transform(item) if self.transform else item
@@ -147,10 +157,13 @@ def sequence_batches(
     seed: int = 0,
     as_jax: bool = False,
     drop_last: bool = True,
+    verify: bool = True,
 ):
     """Yield ``(x, flight_ids, start_rows)``: x (batch, seq_len, len(columns)) float32 windows cut from
-    whole flights (a window never crosses flights), ``stride`` rows apart (default: seq_len)."""
-    ds = Dataset(root)
+    whole flights (a window never crosses flights), ``stride`` rows apart (default: seq_len).
+    ``root``: a dataset folder or an open :class:`Dataset`; ``verify``: check each shard's sha256
+    before its first read."""
+    ds = root if isinstance(root, Dataset) else Dataset(root, verify=verify)
     stride = stride or seq_len
     rng = np.random.default_rng(seed)
     flights = list(ds.flight_ids)

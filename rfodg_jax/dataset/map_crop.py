@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.dataset.integrity import DatasetError
 
 ORIENTATIONS = ("north_up", "heading")
 
@@ -217,13 +218,21 @@ class OrthoWindowReader:
 
     The file is opened lazily, once per process and thread, on first use, and the handle is not
     pickled: a copy sent to (or forked into) a DataLoader worker opens its own. Only the window a
-    crop needs is read (for coarse crops, its box pyramid is built from that window alone)."""
+    crop needs is read (for coarse crops, its box pyramid is built from that window alone).
+    ``path`` is taken as given: :class:`rfodg_jax.dataset.loaders.FrameDataset` passes the
+    dataset's ``region.ortho`` checked by :meth:`rfodg_jax.dataset.reader.Dataset.region_path`
+    (inside the dataset, a TIFF file). A missing or unreadable file is a DatasetError."""
 
     def __init__(self, path):
         import rasterio
+        import rasterio.errors
 
         self.path = Path(path)
-        with rasterio.open(self.path) as src:
+        try:
+            src = rasterio.open(self.path)
+        except rasterio.errors.RasterioIOError as e:
+            raise DatasetError(f"the orthophoto {self.path} is missing or not a readable GeoTIFF: {e}") from None
+        with src:
             t = src.transform
             if abs(t.a + t.e) > 1e-9 * abs(t.a) or t.b or t.d:
                 raise ValueError(f"{self.path}: the orthophoto is not north-up with square pixels")

@@ -1,9 +1,11 @@
-"""``rfodg-evaluate <dataset> [--out DIR] [--strict] [--dem PATH] [key=value ...]``.
+"""``rfodg-evaluate <dataset> [--out DIR] [--strict] [--dem PATH] [--no-verify] [key=value ...]``.
 
 The key=value overrides are the ``evaluate`` group's (``EvaluateConf`` in rfodg_jax/core/schema.py),
 e.g. ``sift.frames_per_flight=8``, ``plots.profiles=12``. Exit status: 0 when it ran (failed checks
 are reported loudly), 1 when a consistency check failed under --strict, 2 when the dataset or an
-option is unusable.
+option is unusable — a shard whose sha256 or row count differs from manifest.json is unusable:
+one line naming the shard and both digests, exit 2, with or without --strict, before anything is
+written. ``--no-verify`` (or ``verify_checksums=false``) skips the sha256.
 """
 
 from __future__ import annotations
@@ -29,6 +31,11 @@ def parse(argv):
     ap.add_argument("--out", help="output folder (default: <dataset>/eval)")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a consistency check fails")
     ap.add_argument("--dem", help="DEM GeoTIFF for the elevation check (default: the manifest's source DEM)")
+    ap.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="skip the shards' sha256 against manifest.json (same as verify_checksums=false)",
+    )
     ap.add_argument("overrides", nargs="*", help="key=value settings of the evaluate group (EvaluateConf)")
     return ap.parse_intermixed_args(argv)
 
@@ -45,6 +52,8 @@ def config_from_args(args):
             c[k] = getattr(args, k)
     if args.strict:
         c["strict"] = True
+    if args.no_verify:
+        c["verify_checksums"] = False
     return EvalConfig.from_cfg(c)
 
 

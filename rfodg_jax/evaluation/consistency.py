@@ -11,15 +11,16 @@ from first differences, which cancel slowly varying biases and drifts.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 
 import numpy as np
 
 from rfodg_jax.core.math3d import rotvec_to_matrix
 from rfodg_jax.dataset.columns import STAMPED_SENSORS
+from rfodg_jax.dataset.integrity import FrameError, check_png, inside
 from rfodg_jax.dataset.poses import mount, sensor_poses
 from rfodg_jax.dataset.reader import named_rows, sample_rows
+from rfodg_jax.dataset.shards import sha256_of
 from rfodg_jax.evaluation.elevation import lidar_rows
 from rfodg_jax.evaluation.geometry import cast
 
@@ -275,8 +276,11 @@ def _sigma_check(
     )
 
 
-def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bool = True) -> list[Check]:
-    """Pool the per-flight partials (flight order) and decide every check."""
+def checks(
+    parts: list[dict], manifest: dict, dataset_root, verify_checksums: bool = True, digests: dict | None = None
+) -> list[Check]:
+    """Pool the per-flight partials (flight order) and decide every check. ``digests``: {shard:
+    sha256} already computed (a verifying :class:`Dataset`'s ``digests``), not hashed again."""
     root = dataset_root
     sens = manifest["sensors"]
     rate = float(manifest["rows"]["rate_hz"])
@@ -291,7 +295,7 @@ def checks(parts: list[dict], manifest: dict, dataset_root, verify_checksums: bo
     out.append(_baro_check(parts, sens["baro"]))
     out += _lidar_checks(parts, sens["lidar"])
     if verify_checksums:
-        out.append(_checksum_check(manifest, root))
+        out.append(_checksum_check(manifest, root, digests))
     return out
 
 
@@ -370,22 +374,29 @@ def _rate_checks(parts: list, sens: dict, rate_hz: float) -> list[Check]:
 
 
 def _frame_checks(parts: list, sens: dict, root, flights: dict) -> list[Check]:
-    """Every listed frame file on disk, and the frames per flight against the manifest."""
+    """Every listed frame file on disk and a whole PNG, and the frames per flight against the manifest."""
     out = []
     cam = sens.get("camera", {})
     # frames on disk, and the manifest's frame counts
-    missing, total = [], 0
+    missing, damaged, total = [], [], 0
     for _, p in parts:
         total += len(p["frames"])
-        missing += [nm for nm in p["frames"] if not (root / nm).is_file()]
+        for nm in p["frames"]:
+            f = inside(root, nm, "image_name / depth_name")  # outside the dataset: an error, not a finding
+            try:
+                check_png(f)
+            except FrameError:
+                (damaged if f.is_file() else missing).append(nm)
+    listing = lambda names: f"{', '.join(names[:5])}{' …' if len(names) > 5 else ''}"
     out.append(
         Check(
             "frames_present",
-            not missing,
-            len(missing),
+            not missing and not damaged,
+            len(missing) + len(damaged),
             0,
-            f"every image_name / depth_name names a file ({total} listed)"
-            + (f": missing {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}" if missing else ""),
+            f"every image_name / depth_name names a whole PNG file ({total} listed)"
+            + (f": missing {listing(missing)}" if missing else "")
+            + (f"{';' if missing else ':'} truncated or not PNG {listing(damaged)}" if damaged else ""),
         )
     )
     if cam.get("frames_rendered"):
@@ -594,15 +605,15 @@ def _lidar_checks(parts: list, lid: dict) -> list[Check]:
     return out
 
 
-def _checksum_check(manifest: dict, root) -> Check:
-    """Every shard's sha256 against the manifest's record."""
+def _checksum_check(manifest: dict, root, digests: dict | None = None) -> Check:
+    """Every shard's sha256 against the manifest's record; ``digests`` ({shard: sha256}) are taken as
+    computed (the reader hashed those shards before reading them), the others are hashed here. In
+    rfodg-evaluate a mismatch has already stopped the run (exit 2); this check records the result."""
     bad = []
-    for s in manifest.get("shards", []):
-        hsh = hashlib.sha256()
-        with open(root / s["path"], "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 22), b""):
-                hsh.update(block)
-        if hsh.hexdigest() != s.get("sha256"):
+    digests = digests or {}
+    for i, s in enumerate(manifest.get("shards", [])):
+        got = digests.get(s["path"]) or sha256_of(inside(root, s["path"], f"manifest key shards[{i}].path"))
+        if got != s.get("sha256"):
             bad.append(s["path"])
     return Check(
         "shard_checksums",

@@ -128,7 +128,7 @@ def write_all(out: Path, ds, metrics: dict, tracks, profiles, paths, draws) -> d
     figs = {
         "overview": overview(
             out / "overview.png",
-            ds.root / ds.manifest["region"]["ortho"],
+            ds.region_path("ortho"),
             tracks,
             f"{ds.root.name}: {len(tracks)} flights"
             + (" (shaded relief)" if ds.manifest["region"].get("ortho_is_shaded_relief") else ""),

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 from rfodg_jax.dataset.atomic import write_json_atomic
 from rfodg_jax.dataset.manifest import engine_info
 from rfodg_jax.dataset.poses import sensor_poses
-from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
+from rfodg_jax.dataset.reader import Dataset, DatasetError, FrameError, named_rows
 from rfodg_jax.evaluation import consistency, elevation, image_to_map, reference
 from rfodg_jax.evaluation.config import EvalConfig
 from rfodg_jax.evaluation.geometry import world_heightfield
@@ -39,7 +39,7 @@ def _dem_for(ds: Dataset, cfg: EvalConfig):
     src = ds.manifest["region"].get("source_dem")
     if src and Path(src).is_file():
         return Path(src), False, f"{src} (the source DEM, sampled with rasterio)"
-    world = ds.root / ds.manifest["region"]["dem"]
+    world = ds.region_path("dem")
     return (
         world,
         True,
@@ -59,7 +59,7 @@ def _dsm_for(ds: Dataset):
     src = reg.get("source_dsm")
     if src and Path(src).is_file():
         return Path(src), False
-    return ds.root / reg["dsm"], True
+    return ds.region_path("dsm"), True
 
 
 def _frame_rows(a, k: int) -> np.ndarray:
@@ -82,10 +82,10 @@ def _register_frames(pool, ds, a, rows, man, hf, ortho, cfg, keep):
         name = a["image_name"][r]
         try:
             frame = ds.image(name)
-        except DatasetError:  # reported by the frames_present check, which names the file
+        except FrameError:  # reported by the frames_present check, which names the file
             return {
                 "registered": False,
-                "reason": "frame file missing",
+                "reason": "frame file missing" if not ds.frame_path(name).is_file() else "frame file damaged",
                 "image_name": name,
                 "t_s": float(a["timestamp"][r]),
             }
@@ -122,7 +122,7 @@ def evaluate(root, cfg: EvalConfig | DictConfig | dict | None = None) -> dict:
     ctx = _open_evaluation(root, cfg)
     ds, man, out = ctx["ds"], ctx["man"], ctx["out"]
     res = _evaluate_flights(ctx, cfg)
-    checks = consistency.checks(res["parts"], man, ds.root, cfg.verify_checksums)
+    checks = consistency.checks(res["parts"], man, ds.root, cfg.verify_checksums, ds.digests)
     failed = [c.name for c in checks if not c.passed]
     metrics = _metrics(ctx, cfg, res["flights"], checks, failed)
     figures = {}
@@ -140,10 +140,11 @@ def evaluate(root, cfg: EvalConfig | DictConfig | dict | None = None) -> dict:
 
 
 def _open_evaluation(root, cfg: EvalConfig) -> dict:
-    """Open the dataset (schemas checked), clear the output folder, open the DEMs and orthophoto: the run's context."""
-    ds = Dataset(root)
+    """Open the dataset (every shard's sha256 unless cfg.verify_checksums is off, row counts and
+    schemas checked), clear the output folder, open the DEMs and orthophoto: the run's context."""
+    ds = Dataset(root, verify=cfg.verify_checksums)
     man = ds.manifest
-    for shard in ds.shard_paths:
+    for shard in ds.shard_paths:  # a corrupt shard stops the run here, before the output folder is touched
         ds.check_schema(shard)
     out = Path(cfg.out).expanduser().resolve() if cfg.out else ds.root / "eval"
     (out / "kml").mkdir(parents=True, exist_ok=True)
@@ -151,8 +152,7 @@ def _open_evaluation(root, cfg: EvalConfig) -> dict:
         (out / stale).unlink(missing_ok=True)
     frame = WorldFrame.from_dict(man["world_frame"])
     # what the LiDAR and camera saw: the DSM where the dataset has one, else the DEM
-    surface = man["region"].get("dsm") or man["region"]["dem"]
-    surface_tif = ds.root / surface
+    surface_tif = ds.region_path("dsm" if man["region"].get("dsm") else "dem")
     if not surface_tif.is_file():
         raise DatasetError(f"{ds.root}: the region surface {surface_tif} is missing")
     hf = world_heightfield(surface_tif)
@@ -162,7 +162,7 @@ def _open_evaluation(root, cfg: EvalConfig) -> dict:
     sift_on = cfg.sift_frames_per_flight > 0 and bool(cam.get("frames_rendered"))
     ortho = None
     if sift_on:
-        ortho_tif = ds.root / man["region"]["ortho"]
+        ortho_tif = ds.region_path("ortho")
         if not ortho_tif.is_file():
             raise DatasetError(f"{ds.root}: the region orthophoto {ortho_tif} is missing")
         ortho = image_to_map.MapImage.open(ortho_tif)

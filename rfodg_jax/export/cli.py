@@ -1,11 +1,16 @@
 """``rfodg-export <dataset> format=csv|rosbag|kml|visloc|colmap|nerf|webdataset|hf [out=DIR] [flights=[0,3]]
-[storage=mcap|sqlite3] [camera_mount=actual|nominal] [shard_size=1000] [window_s=1.0] [map_crop.size_px=...]``.
+[storage=mcap|sqlite3] [camera_mount=actual|nominal] [shard_size=1000] [window_s=1.0] [map_crop.size_px=...]
+[--no-verify]``.
 
 Hydra-style ``key=value`` overrides after the dataset folder. Output goes to ``<dataset>/export/<format>/``
 unless ``out`` says otherwise: csv → ``flight_NNNNNN.csv``, rosbag → ``flight_NNNNNN/`` rosbag2
 folders, kml → ``flight_NNNNNN.kml``, visloc → UAV-VisLoc's ``NN/`` folders and
 ``satellite_coordinates_range.csv``, colmap → ``flight_NNNNNN/{images,sparse/0}``, nerf →
 ``flight_NNNNNN/transforms.json``, webdataset and hf → see docs/export.md.
+
+Each shard is checked against manifest.json's sha256 (and row count) before it is read, and each
+frame is checked to be a whole PNG before it is copied or decoded; a failure is one line naming the
+file, exit 2. ``--no-verify`` skips the sha256 (docs/dataset.md, "Integrity on read").
 """
 
 from __future__ import annotations
@@ -38,7 +43,9 @@ FORMATS = ("csv", "rosbag", "kml", "visloc", "colmap", "nerf", "webdataset", "hf
 WHOLE_DATASET_FORMATS = ("webdataset", "hf")  # written by another module in one call over the flights
 
 
-def run(dataset, overrides) -> Path:
+def run(dataset, overrides, verify: bool = True) -> Path:
+    """Export the dataset at ``dataset`` as the ``key=value`` ``overrides`` say; ``verify``: check
+    each shard's sha256 before reading it. Returns the output folder."""
     bad = [o for o in overrides if "=" not in o]
     if bad:
         raise DatasetError(f"expected key=value overrides after the dataset folder, got {bad}")
@@ -48,11 +55,12 @@ def run(dataset, overrides) -> Path:
         raise DatasetError(f"unknown export option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
     if cfg.format not in FORMATS:
         raise DatasetError(f"format must be one of {', '.join(FORMATS)}, got {cfg.format!r}")
-    ds = Dataset(dataset)
+    ds = Dataset(dataset, verify=verify)
     flights = list(cfg.flights) if cfg.flights is not None else ds.flight_ids
     missing = sorted(set(flights) - set(ds.flight_ids))
     if missing:
         raise DatasetError(f"{ds.root} has no flight(s) {missing[:5]}")
+    ds.check_shards(flights)  # a corrupt shard stops the export before anything is written
     out = Path(cfg.out) if cfg.out else ds.root / "export" / cfg.format
     if cfg.format in WHOLE_DATASET_FORMATS:
         _whole_dataset_exporter(cfg.format)(ds, out, flights, cfg)
@@ -94,12 +102,14 @@ def _whole_dataset_exporter(fmt: str):
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verify = "--no-verify" not in argv
+    argv = [a for a in argv if a != "--no-verify"]
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0 if argv else 2
     try:
-        out = run(argv[0], argv[1:])
+        out = run(argv[0], argv[1:], verify=verify)
     except RfodgError as e:
         print(f"rfodg-export: error: {e}", file=sys.stderr)
         return 2

@@ -34,6 +34,7 @@ import numpy as np
 
 from rfodg_jax.core.math3d import quat_to_matrix, rotvec_to_matrix
 from rfodg_jax.dataset.atomic import temp_path, write_text_atomic
+from rfodg_jax.dataset.integrity import check_png
 from rfodg_jax.dataset.poses import mount
 from rfodg_jax.dataset.reader import Dataset, DatasetError, named_rows
 
@@ -87,12 +88,18 @@ def frame_poses(ds: Dataset, flight_id: int, which: str = "actual", columns=()) 
     }
 
 
-def link_frame(src: Path, dst: Path) -> None:
+def link_frame(src: Path, dst: Path, png: bool = True) -> None:
     """``dst`` as a hard link to ``src`` (a copy where the file system has no hard links), replacing
-    any file there; written under a temporary name and renamed, so it is whole or absent."""
+    any file there; written under a temporary name and renamed, so it is whole or absent.
+
+    ``png``: ``src`` is a frame, checked to be a whole PNG first (signature and IEND chunk: a
+    truncated frame is not passed on), FrameError naming it otherwise. ``src`` must already be
+    contained in the dataset (:meth:`Dataset.frame_path`)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
-    if not src.is_file():
-        raise DatasetError(f"frame {src} is missing")
+    if png:
+        check_png(src)
+    elif not src.is_file():
+        raise DatasetError(f"{src} is missing")
     tmp = temp_path(dst, keep_suffix=True)
     if tmp.exists():
         tmp.unlink()
@@ -161,7 +168,7 @@ def write_flight_model(ds: Dataset, flight_id: int, out_dir, camera_mount: str =
     sparse.mkdir(parents=True, exist_ok=True)
     names = [Path(n).name for n in fp["names"]]
     for rel, name in zip(fp["names"], names):
-        link_frame(ds.root / rel, out_dir / "images" / name)
+        link_frame(ds.frame_path(rel), out_dir / "images" / name)
     R_cw = np.swapaxes(fp["R_wo"], 1, 2)
     t_cw = -np.einsum("nij,nj->ni", R_cw, fp["C"])
     q = rot_to_quat_wxyz(R_cw)

@@ -78,9 +78,10 @@ def features(window_rows: int, map_crop: MapCrop | None):
     return datasets.Features(feats)
 
 
-def _rows(root: str, flights, map_crop: dict | None, window_s: float):
-    """The generator ``datasets.Dataset.from_generator`` runs: one dict per frame."""
-    ds = Dataset(root)
+def _rows(root: str, flights, map_crop: dict | None, window_s: float, verify: bool = True):
+    """The generator ``datasets.Dataset.from_generator`` runs: one dict per frame (its own Dataset:
+    the arguments must be picklable and hashable for ``datasets``' fingerprint)."""
+    ds = Dataset(root, verify=verify)
     K = camera_block(ds)["K"]
     for item, extras in frame_samples(ds, flights, MapCrop.of(map_crop), window_s):
         row = {
@@ -89,7 +90,7 @@ def _rows(root: str, flights, map_crop: dict | None, window_s: float):
             "frame_index": int(item["frame_index"]),
             "image_name": item["image_name"],
             "timestamp": float(item["timestamp"]),
-            "image": {"bytes": (ds.root / item["image_name"]).read_bytes(), "path": item["image_name"]},
+            "image": {"bytes": ds.frame_bytes(item["image_name"]), "path": item["image_name"]},
             "position_m": item["position_m"],
             "quat_wxyz": item["quat_wxyz"],
             "velocity_mps": extras["velocity_mps"],
@@ -134,6 +135,7 @@ def export_hf(ds: Dataset, out, flights=None, cfg=None) -> Path:
                 "flights": None if flights is None else tuple(int(f) for f in flights),
                 "map_crop": map_crop.as_dict() if map_crop is not None else None,
                 "window_s": window_s,
+                "verify": ds.verify,
             },
             fingerprint=f"rfodg-{ds.manifest.get('fingerprint', 'x')}-{os.getpid()}",
         )

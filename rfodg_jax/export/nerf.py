@@ -90,7 +90,7 @@ def write_flight_transforms(ds: Dataset, flight_id: int, out_dir, camera_mount: 
     frames = []
     for j, (rel, r) in enumerate(zip(fp["names"], rows)):
         name = Path(rel).name
-        link_frame(ds.root / rel, out_dir / "images" / name)
+        link_frame(ds.frame_path(rel), out_dir / "images" / name)
         T = np.eye(4)
         T[:3, :3] = fp["R_wo"][j] @ OPTICAL_TO_GL
         T[:3, 3] = P[j]
@@ -101,7 +101,7 @@ def write_flight_transforms(ds: Dataset, flight_id: int, out_dir, camera_mount: 
         }
         dn = a["depth_name"][r] if depth else None
         if dn:
-            link_frame(ds.root / dn, out_dir / "depth" / Path(dn).name)
+            link_frame(ds.frame_path(dn, "depth_name"), out_dir / "depth" / Path(dn).name)
             frame["depth_file_path"] = f"depth/{Path(dn).name}"
         frames.append(frame)
     meta["frames"] = frames

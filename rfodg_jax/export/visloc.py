@@ -91,7 +91,7 @@ def write_map(ds: Dataset, path: Path) -> dict:
     import rasterio
     from rasterio.warp import Resampling, calculate_default_transform, reproject
 
-    src_path = ds.root / ds.manifest["region"]["ortho"]
+    src_path = ds.region_path("ortho")
     if not src_path.is_file():
         raise DatasetError(f"{ds.root}: the orthophoto {src_path} is missing")
     with rasterio.open(src_path) as src:
@@ -160,7 +160,7 @@ def write_flight(ds: Dataset, flight_id: int, out_dir: Path, date: str | None = 
     rows = []
     for i, rel in enumerate(fp["names"]):
         name = Path(rel).name
-        link_frame(ds.root / rel, d / "drone" / name)
+        link_frame(ds.frame_path(rel), d / "drone" / name)
         rows.append(
             [
                 i + 1,
@@ -194,7 +194,7 @@ def export_visloc(ds: Dataset, out_dir, flight_ids=None, progress=None) -> Path:
     region = Path(str(ds.manifest["region"].get("source_dem") or ds.root.name)).stem
     for fid in progress(flights) if progress else flights:
         if fid != flights[0]:
-            link_frame(first, out_dir / flight_dir_name(fid) / map_name(fid))
+            link_frame(first, out_dir / flight_dir_name(fid) / map_name(fid), png=False)
         write_flight(ds, fid, out_dir, date)
     # satellite_coordinates_range.csv: this export's maps, and those of flights exported before to the same folder
     table = {}

@@ -81,7 +81,7 @@ def frame_samples(ds: Dataset, flights, map_crop: MapCrop | None, window_s: floa
     """(FrameDataset item, row extras) of every frame of ``flights`` (default all), in (flight,
     frame) order. The extras are the row's values FrameDataset does not carry: velocity, true
     AMSL, the GPS altitude and the GPS sample's stamp."""
-    fd = FrameDataset(ds.root, window_s=window_s, flights=flights, map_crop=map_crop)
+    fd = FrameDataset(ds, window_s=window_s, flights=flights, map_crop=map_crop)  # ds's shard verdicts reused
     order = sorted(range(len(fd)), key=lambda i: fd.index[i])
     for i in order:
         fid, r = fd.index[i]
@@ -147,7 +147,7 @@ def sample_members(ds: Dataset, item: dict, extras: dict, camera: dict) -> list[
     key = sample_key(item["flight_id"], item["frame_index"])
     members = [
         (f"{key}.json", json.dumps(sample_json(item, extras, camera), allow_nan=False).encode()),
-        (f"{key}.png", (ds.root / item["image_name"]).read_bytes()),
+        (f"{key}.png", ds.frame_bytes(item["image_name"])),
         (f"{key}.imu.npy", _npy(item["imu"])),
         (f"{key}.window_t.npy", _npy(item["window_t"])),
         (f"{key}.baro.npy", _npy(item["baro_amsl"])),

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from rfodg_jax.core.errors import OutputError
 from rfodg_jax.dataset.atomic import is_temp_name
+from rfodg_jax.dataset.integrity import FrameError, check_png
 from rfodg_jax.dataset.shards import sha256_of
 
 log = logging.getLogger("rfodg_jax")
@@ -91,19 +92,12 @@ def frames_present(out: Path, shard: Path) -> bool:
     return all(png_is_whole(out / f) for n in names for f in table.column(n).drop_null().to_pylist())
 
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the IEND chunk: length 0, type, CRC
-
-
 def png_is_whole(path: Path) -> bool:
-    """A PNG file that starts with the signature and ends with the IEND chunk (a cut-short file
-    does not); reads 20 bytes."""
+    """A PNG that starts with the signature and ends with the IEND chunk (a cut-short one does not)."""
     try:
-        with open(path, "rb") as f:
-            head = f.read(8)
-            f.seek(-12, os.SEEK_END)
-            return head == _PNG_SIGNATURE and f.read(12) == _PNG_END
-    except OSError:
+        check_png(path)
+        return True
+    except FrameError:
         return False
 
 

@@ -1,6 +1,10 @@
 """Running a baseline localizer over a dataset's flights and writing its estimates as CSV, in the
 columns ``rfodg-score`` reads: ``flight_id, timestamp, x, y, z`` (world frame, m) and the
-covariance ``cov_xx, cov_xy, cov_xz, cov_yy, cov_yz, cov_zz`` (m²)."""
+covariance ``cov_xx, cov_xy, cov_xz, cov_yy, cov_yz, cov_zz`` (m²).
+
+The dataset is read through :class:`rfodg_jax.dataset.reader.Dataset`: shards checked against
+manifest.json's sha256 before they are read (``verify=False`` skips it), region files and frames
+contained in the dataset, frames checked to be whole PNGs."""
 
 from __future__ import annotations
 
@@ -21,14 +25,16 @@ COLUMNS = ("flight_id", "timestamp", "x", "y", "z", "cov_xx", "cov_xy", "cov_xz"
 def _surface(ds: Dataset):
     from rfodg_jax.evaluation.geometry import world_heightfield
 
-    reg = ds.manifest["region"]
-    return world_heightfield(ds.root / (reg.get("dsm") or reg["dem"]))
+    return world_heightfield(ds.region_path("dsm" if ds.manifest["region"].get("dsm") else "dem"))
 
 
-def run_trn(root, out_csv, t_cut_s: float = 0.0, cfg: trn.TrnConfig = trn.TrnConfig(), batch: int = 64) -> dict:
+def run_trn(
+    root, out_csv, t_cut_s: float = 0.0, cfg: trn.TrnConfig = trn.TrnConfig(), batch: int = 64, verify: bool = True
+) -> dict:
     """The TRN particle filter on every flight of the dataset at ``root`` from ``t_cut_s`` on;
-    writes ``out_csv`` and returns {"flights", "estimates", "wall_s", "samples_per_s"}."""
-    ds = Dataset(root)
+    writes ``out_csv`` and returns {"flights", "estimates", "wall_s", "samples_per_s"}. ``verify``:
+    check each shard's sha256 before reading it."""
+    ds = Dataset(root, verify=verify)
     frame = WorldFrame.from_dict(ds.manifest["world_frame"])
     hf = _surface(ds)
     baro_sigma = float(ds.manifest["sensors"]["baro"].get("altitude_noise_sigma_m", 0.1))
@@ -78,11 +84,18 @@ def write_estimates(path, table: np.ndarray) -> Path:
 
 
 def run_visual(
-    root, out_csv, t_cut_s: float = 0.0, cfg: visual.VisualConfig = visual.VisualConfig(), batch: int = 16
+    root,
+    out_csv,
+    t_cut_s: float = 0.0,
+    cfg: visual.VisualConfig = visual.VisualConfig(),
+    batch: int = 16,
+    verify: bool = True,
 ) -> dict:
     """The visual baseline on every flight's frames from ``t_cut_s`` on; writes ``out_csv`` (one row
-    per frame) and returns {"flights", "estimates", "matched", "wall_s", "frames_per_s"}."""
-    ds = Dataset(root)
+    per frame) and returns {"flights", "estimates", "matched", "wall_s", "frames_per_s"}. ``verify``:
+    check each shard's sha256 before reading it."""
+    ds = Dataset(root, verify=verify)
+    ds.region_path("ortho")  # contained and a TIFF, before visual.load_map opens it
     frame = WorldFrame.from_dict(ds.manifest["world_frame"])
     mapimg, geo = visual.load_map(ds)
     K = np.asarray(ds.manifest["sensors"]["camera"]["camera_info"]["K"], np.float32).reshape(3, 3)

@@ -4,8 +4,10 @@ Scores a localizer's estimates (CSV, Parquet or TUM files, folders of them, or `
 dataset's own onboard EKF estimate) against the dataset's ground truth and writes metrics.json,
 report.md and figures to ``out=DIR`` (default ``<DATASET>/score/<estimates name>/``). Options:
 out, key, position, flight_id, scope, recall.thresholds_m, rpe.distances_m, plots.enabled,
-plots.flights, report.max_flights (docs/scoring.md). Exit status: 0 when it scored, 2 with one line
-naming the file and the problem when an input or option is unusable.
+plots.flights, report.max_flights, verify (docs/scoring.md). ``--no-verify`` is ``verify=false``:
+the dataset's shards are then read without checking their sha256 against manifest.json. Exit status:
+0 when it scored, 2 with one line naming the file and the problem when an input or option is
+unusable (a shard whose sha256 or row count differs from manifest.json included).
 """
 
 from __future__ import annotations
@@ -35,11 +37,12 @@ def parse(argv: list[str]):
         prog=PROG, description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("inputs", nargs="+", metavar="DATASET ESTIMATES [...] [key=value ...]")
-    ns = ap.parse_args(argv)
+    ap.add_argument("--no-verify", action="store_true", help="skip the shards' sha256 (same as verify=false)")
+    ns = ap.parse_intermixed_args(argv)
     pos, opts = split_args(ns.inputs)
     if len(pos) < 2:
         raise RfodgError(f"expected a dataset folder and at least one estimates file, got {pos or 'none'}")
-    return pos[0], pos[1:], opts
+    return pos[0], pos[1:], opts + (["verify=false"] if ns.no_verify else [])
 
 
 def main(argv=None) -> int:

@@ -32,7 +32,8 @@ class ScoreConfig:
     ``recall_of_all`` (every dataset flight, or only the flights the estimates name);
     ``recall_thresholds_m``: horizontal-error thresholds of ``recall``; ``rpe_distances_m``: the
     RPE's path lengths; ``plots_flights``: flights that get figures (the first N scored); ``plots``:
-    figures at all."""
+    figures at all; ``verify``: check each dataset shard's sha256 against manifest.json before
+    reading it (``verify=false`` or ``--no-verify`` skips it)."""
 
     out: str | None = None
     key: str = "auto"
@@ -44,6 +45,7 @@ class ScoreConfig:
     plots: bool = True
     plots_flights: int = 4
     report_max_flights: int = 100
+    verify: bool = True
 
     @classmethod
     def from_overrides(cls, overrides) -> ScoreConfig:
@@ -72,6 +74,7 @@ class ScoreConfig:
             "plots.enabled": "plots",
             "plots.flights": "plots_flights",
             "report.max_flights": "report_max_flights",
+            "verify": "verify",
         }
         unknown = sorted(set(d) - set(names))
         if unknown:
@@ -89,8 +92,9 @@ class ScoreConfig:
         fo = kw.get("flight_id")
         if fo is not None and (not isinstance(fo, int) or isinstance(fo, bool)):
             raise ScoreError(f"option flight_id: must be an integer, got {kw['flight_id']!r}")
-        if "plots" in kw and not isinstance(kw["plots"], bool):
-            raise ScoreError(f"option plots.enabled: must be true or false, got {kw['plots']!r}")
+        for k, name in (("plots", "plots.enabled"), ("verify", "verify")):
+            if k in kw and not isinstance(kw[k], bool):
+                raise ScoreError(f"option {name}: must be true or false, got {kw[k]!r}")
         if "out" in kw and kw["out"] is not None:
             kw["out"] = str(kw["out"])
         return cls(**kw)

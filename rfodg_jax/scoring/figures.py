@@ -124,7 +124,8 @@ def recall_curve(path, h_m, n_reference: int, thresholds_m, reference: str) -> s
 
 def draw_all(out: Path, ds, plot: list, h_all_m, m: dict, cfg) -> list[str]:
     """Every figure of a score; returns their file names (in ``out``)."""
-    ortho = ds.root / ds.manifest.get("region", {}).get("ortho", "region/ortho.tif")
+    has = (ds.manifest.get("region") or {}).get("ortho")
+    ortho = ds.region_path("ortho") if has else ds.root / "region" / "ortho.tif"  # contained either way
     names = []
     for fid, truth, r in plot:
         names.append(errors_over_time(out / f"errors_flight_{fid:06d}.png", fid, r["t_s"], r["h_m"], r["v_m"]))

@@ -173,7 +173,7 @@ def score(dataset, estimates, cfg=None) -> dict:
     ``<dataset>/score/<estimates name>/``). Returns {'out', 'metrics', 'figures'}; raises ScoreError
     (an RfodgError) for bad input."""
     cfg = as_config(cfg)
-    ds, wf = open_dataset(dataset)
+    ds, wf = open_dataset(dataset, cfg.verify)
     est = load_estimates(ds, wf, estimates, cfg)
     key = resolve_key(est, cfg.key)
     fid, masks = assign_flights(est, key)

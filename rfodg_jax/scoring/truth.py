@@ -15,11 +15,12 @@ ONBOARD_COLUMNS = ["timestamp", "est_tx", "est_ty", "est_tz", "est_qw", "est_qx"
                    "est_pos_std_x", "est_pos_std_y", "est_pos_std_z"]  # fmt: skip
 
 
-def open_dataset(root) -> tuple[Dataset, WorldFrame]:
+def open_dataset(root, verify: bool = True) -> tuple[Dataset, WorldFrame]:
     """The dataset at ``root`` and its world frame; ScoreError naming the folder when it is not a
-    complete rfodg-jax dataset."""
+    complete rfodg-jax dataset. ``verify``: its shards are checked against manifest.json's sha256
+    before their first read (an IntegrityError naming the shard, raised as it is, from the reads)."""
     try:
-        ds = Dataset(root)
+        ds = Dataset(root, verify=verify)
         wf = WorldFrame.from_dict(ds.manifest["world_frame"])
         ds.row_rate_hz  # noqa: B018  (the manifest must say the row rate)
     except DatasetError as e:
@@ -49,6 +50,8 @@ def onboard_estimates(ds: Dataset) -> Estimates:
     try:
         for fid, a in ds.iter_flights(columns=ONBOARD_COLUMNS):
             parts.append((fid, a))
+    except DatasetError:  # a corrupt or uncontained shard says so itself
+        raise
     except Exception as e:  # a shard without the est_* columns (an older dataset)
         raise ScoreError(f"{ds.root}: the dataset has no onboard estimate columns (est_tx, ...): {e}") from None
     cat = lambda k: np.concatenate([np.asarray(a[k], np.float64) for _, a in parts]) if parts else np.zeros(0)
