@@ -19,10 +19,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import FRAMES, cfg
 
 from rfodg_jax.core.errors import OutputError
+from rfodg_jax.dataset.columns import SPOOL_DTYPES
 from rfodg_jax.dataset.reader import Dataset, DatasetError
 from rfodg_jax.job.generate import generate
 from rfodg_jax.job.output import LOCK_NAME, OutputLock
@@ -245,3 +247,66 @@ def test_lock_in_this_process_and_its_release(tmp_path):
     assert not (out / LOCK_NAME).exists()
     with OutputLock(out):  # and it can be taken again
         pass
+
+
+def test_size_estimate_matches_a_real_dataset_and_refuses_a_full_disk(rendered, tmp_path, monkeypatch):
+    import shutil as sh
+
+    from rfodg_jax.job import budget
+    from rfodg_jax.job.plan import plan_job
+    from rfodg_jax.job.settings import Settings
+
+    s = Settings.from_cfg(cfg(*FRAMES, f"output.dir={tmp_path / 'new'}"))
+    est = budget.estimate(s, plan_job(s))
+    man = json.loads((rendered / "manifest.json").read_text())
+    assert est.rows == man["summary"]["rows"] and est.frames == man["summary"]["frames"]
+    shards = sum(p.stat().st_size for p in (rendered / "shards").glob("*.parquet"))
+    frames = sum(p.stat().st_size for p in (rendered / "data_recordings").rglob("*.png"))
+    assert 0.7 * shards < est.shard_bytes < 2.0 * shards  # an estimate, on the safe side of the real size
+    assert frames < est.frame_bytes < 4.0 * frames
+    row_bytes = sum(np.dtype(d).itemsize for d in SPOOL_DTYPES.values())
+    assert est.spool_bytes == (4 + 2) * 601 * row_bytes  # both batches (4 and 2 flights × 601 rows) in flight
+
+    real = sh.disk_usage
+    monkeypatch.setattr(budget.shutil, "disk_usage", lambda p: real(p)._replace(free=est.needed_bytes // 2))
+    out = tmp_path / "new"
+    with pytest.raises(OutputError, match=r"needs about .* GB and the disk has .* GB free \(.* rows, .* frames"):
+        generate(cfg(*FRAMES, f"output.dir={out}"))
+    assert not out.exists()  # refused before anything was written
+
+
+def test_fingerprint_is_content_not_speed(tmp_path, default_region):
+    from omegaconf import OmegaConf
+
+    from rfodg_jax.job.manifest import input_digests, job_fingerprint
+    from rfodg_jax.job.settings import Settings
+
+    def fp(*over):
+        c = cfg(*FRAMES, f"output.dir={tmp_path}", *over)
+        s = Settings.from_cfg(c)
+        return job_fingerprint(s, OmegaConf.to_container(c, resolve=True), input_digests(s))
+
+    base = fp()
+    speed = [
+        "physics.batch_size=64",
+        "physics.chunk_s=7",
+        "physics.shard=false",
+        "render.png_workers=3",
+        "render.batch_frames=5",
+        "render.vmap_frames=2",
+        "output.shard_workers=2",
+        "output.progress=true",
+        f"terrain.cache_dir={tmp_path / 'c'}",
+        "output.overwrite=true",
+    ]
+    assert fp(*speed) == base
+    content = [
+        "seed=1",
+        "trajectory.duration_s=4",
+        "sensors.gps.horizontal_sigma_m=1.5",
+        "output.compression=snappy",
+        "output.flights_per_shard=2",
+        "render.depth=false",
+        "physics.engine=rigid_body",
+    ]
+    assert len({base, *(fp(c) for c in content)}) == len(content) + 1
