@@ -74,6 +74,9 @@ class TerrainConf:
     ortho_resolution_m: float = 1.0  # orthophoto pixel size in the world frame (rounded to nest in the DEM grid)
     relief_resolution_m: float | None = None  # shaded-relief pixel size when there is no orthophoto; null: the DEM's
     cache_dir: str | None = None  # default region cache; null: $RFODG_CACHE_DIR or ~/.cache/rfodg_jax
+    # true: also read URLs (http(s)://, s3://, …), GDAL virtual file systems (/vsicurl/, /vsis3/, …) and VRTs
+    # whose sources are such; false: local files only (local VRT mosaics and /vsizip/ of a local archive are)
+    allow_remote: bool = False
 
 
 # ---------------------------------------------------------------------------------------------- flights

@@ -48,7 +48,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.core.config import read_number
+from rfodg_jax.core.config import boolean, read_number
 from rfodg_jax.core.constants import GRAVITY_W_MPS2
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import Heightfield, height_at
@@ -139,9 +139,9 @@ class EstimatorConfig:
         if c.get("init_pos_h_sigma_m") is not None:
             h_sigma = num("init_pos_h_sigma_m", h_sigma, True)
         return cls(
-            use_gps=bool(c.get("use_gps", True)),
-            use_baro=bool(c.get("use_baro", True)),
-            use_lidar=bool(c.get("use_lidar", False)),
+            use_gps=boolean(c.get("use_gps", True), "estimator.use_gps"),
+            use_baro=boolean(c.get("use_baro", True), "estimator.use_baro"),
+            use_lidar=boolean(c.get("use_lidar", False), "estimator.use_lidar"),
             gps_delay_s=delay,
             gps_gate_sigma=num("gps_gate_sigma", 5.0, True),
             baro_gate_sigma=num("baro_gate_sigma", 5.0, True),

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfodg_jax.core import prng
-from rfodg_jax.core.config import read_range
+from rfodg_jax.core.config import nonneg_float, positive_float, positive_int, read_range
 from rfodg_jax.core.errors import ConfigError, PlacementError
 from rfodg_jax.core.heightfield import Heightfield, height_at, inside
 from rfodg_jax.flights.parametric import KIND_IDS, Parametric, basis_from_normal, derivatives
@@ -55,7 +55,11 @@ class PlacementConfig:
         def rng(name, lo_ok, strict=True):
             return read_range(t, name, getattr(cls, name), "trajectory", lo_ok, strict)
 
-        types = tuple(t.get("types", cls.types))
+        types = t.get("types", cls.types)
+        types = (types,) if isinstance(types, str) else types
+        if not hasattr(types, "__iter__"):
+            raise ConfigError(f"trajectory.types must be a list of flight types from {sorted(KIND_IDS)}, got {types!r}")
+        types = tuple(types)
         for k in types:
             if k not in KIND_IDS:
                 raise ConfigError(f"trajectory.types: unknown type {k!r}; choose from {sorted(KIND_IDS)}")
@@ -71,17 +75,15 @@ class PlacementConfig:
             tilt_deg=tilt,
             heading_deg=rng("heading_deg", -1e9),
             clearance_m=rng("clearance_m", 0.0, strict=False),
-            margin_m=float(t.get("margin_m", cls.margin_m)),
-            max_mean_agl_m=float(t.get("max_mean_agl_m", cls.max_mean_agl_m)),
-            max_speed_mps=float(t.get("max_speed_mps", cls.max_speed_mps)),
-            max_accel_mps2=float(t.get("max_accel_mps2", cls.max_accel_mps2)),
-            max_attempts=int(t.get("max_attempts", cls.max_attempts)),
+            margin_m=nonneg_float(t.get("margin_m", cls.margin_m), "trajectory.margin_m"),
+            max_mean_agl_m=positive_float(t.get("max_mean_agl_m", cls.max_mean_agl_m), "trajectory.max_mean_agl_m"),
+            max_speed_mps=positive_float(t.get("max_speed_mps", cls.max_speed_mps), "trajectory.max_speed_mps"),
+            max_accel_mps2=positive_float(t.get("max_accel_mps2", cls.max_accel_mps2), "trajectory.max_accel_mps2"),
+            max_attempts=positive_int(t.get("max_attempts", cls.max_attempts), "trajectory.max_attempts"),
             terrain_elevation_m=cls.terrain_elevation_m
             if t.get("terrain_elevation_m") is None
             else read_range(t, "terrain_elevation_m", None, "trajectory"),
         )
-        if cfg.max_attempts < 1:
-            raise ConfigError("trajectory.max_attempts must be ≥ 1")
         return cfg
 
 

@@ -14,8 +14,41 @@ CONF_DIR = str(CONF_PATH)
 log = logging.getLogger("rfodg_jax")
 
 
+def main() -> None:
+    """``rfodg-generate [key=value ...]``: a command line whose overrides do not even compose (a
+    typed key given the wrong type, an unknown key) is one line and exit 2, like every other bad
+    input; then Hydra runs the job."""
+    problem = override_problem(sys.argv[1:])
+    if problem:
+        print(f"rfodg-generate: error: {problem}", file=sys.stderr)
+        sys.exit(2)
+    _hydra_main()
+
+
+def override_problem(args: list[str]) -> str | None:
+    """Why the config does not compose with these overrides (None: it does, or the command line
+    is one Hydra interprets beyond plain overrides — flags, a -m sweep — and reports itself)."""
+    if not args or any(a.startswith("-") or "=" not in a or a.startswith(("hydra.", "hydra/", "+hydra")) for a in args):
+        return None
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            compose(config_name="config", overrides=list(args))
+    except (HydraException, OmegaConfBaseException) as e:
+        # Hydra says which override failed (and how to add a new key); OmegaConf says why
+        said = " ".join(line.strip() for line in str(e).strip().splitlines() if line.strip())
+        cause = e.__cause__
+        if isinstance(cause, OmegaConfBaseException) and str(cause).strip():
+            said = f"{said.rstrip('.')}: {str(cause).strip().splitlines()[0]}"
+        return said or type(e).__name__
+    return None
+
+
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
-def main(cfg: DictConfig) -> None:
+def _hydra_main(cfg: DictConfig) -> None:
     # Libraries (JAX, MJX) chat at INFO on the root logger; keep their warnings, show our progress.
     logging.getLogger().setLevel(logging.WARNING)
     log.setLevel(logging.INFO)

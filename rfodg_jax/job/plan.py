@@ -36,6 +36,7 @@ def load_terrain(src: TerrainSource) -> terrain.Region:
         relief_resolution_m=src.relief_resolution_m,
         dsm_path=src.dsm,
         oversample=src.oversample,
+        allow_remote=src.allow_remote,
     )
 
 

@@ -14,7 +14,16 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from rfodg_jax.core import prng
-from rfodg_jax.core.config import positive_float, positive_int, read_range
+from rfodg_jax.core.config import (
+    boolean,
+    choice,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    read_range,
+    text,
+)
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.estimation.ekf import FEEDBACKS, EstimatorConfig
 from rfodg_jax.flights import placement
@@ -27,7 +36,7 @@ from rfodg_jax.physics.variability import VariabilityConfig
 from rfodg_jax.physics.wind import WindConfig
 from rfodg_jax.render import raymarch
 from rfodg_jax.sensors import suite
-from rfodg_jax.terrain.imagery import OrthoSource
+from rfodg_jax.terrain.imagery import OrthoSource, StretchConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,27 +52,34 @@ class TerrainSource:
     cache_dir: str | None
     dsm: str | None = None
     oversample: int = 4
+    allow_remote: bool = False  # terrain.allow_remote: URLs, GDAL virtual file systems, VRTs over them
 
     @classmethod
     def from_cfg(cls, tc) -> TerrainSource:
-        if tc.dem is None and tc.ortho is not None:
+        dem = text(tc.get("dem"), "terrain.dem", allow_none=True)
+        dsm = text(tc.get("dsm"), "terrain.dsm", allow_none=True)
+        if dem is None and tc.get("ortho") is not None:
             raise ConfigError("terrain.ortho is set but terrain.dem is not; give the DEM the orthophoto belongs to")
-        if tc.dem is None and tc.get("dsm") is not None:
+        if dem is None and dsm is not None:
             raise ConfigError("terrain.dsm is set but terrain.dem is not; give the bare-earth DEM the DSM stands on")
-        oversample = tc.get("oversample", 4)
-        if isinstance(oversample, bool) or not isinstance(oversample, int) or oversample < 1:
-            raise ConfigError(f"terrain.oversample must be an integer >= 1, got {oversample!r}")
-        if tc.resolution_m is not None and not (math.isfinite(float(tc.resolution_m)) and float(tc.resolution_m) > 0):
-            raise ConfigError(f"terrain.resolution_m must be a positive number or null, got {tc.resolution_m!r}")
+        oversample = positive_int(tc.get("oversample", 4), "terrain.oversample")
+        resolution = tc.get("resolution_m")
+        positive_float(resolution, "terrain.resolution_m", allow_none=True)
+        relief = tc.get("relief_resolution_m")
+        positive_float(relief, "terrain.relief_resolution_m", allow_none=True)
+        ortho = OrthoSource.from_cfg(tc)
+        if ortho is None:  # shaded relief: the orthophoto's settings are checked all the same
+            OrthoSource(paths=(), bands=tc.get("ortho_bands"), stretch=StretchConfig.from_cfg(tc.get("ortho_stretch")))
         return cls(
-            dem=tc.dem,
-            ortho=OrthoSource.from_cfg(tc),
-            resolution_m=tc.resolution_m,
-            ortho_resolution_m=float(tc.ortho_resolution_m),
-            relief_resolution_m=tc.relief_resolution_m,
-            cache_dir=tc.cache_dir,
-            dsm=tc.get("dsm"),
-            oversample=int(oversample),
+            dem=dem,
+            ortho=ortho,
+            resolution_m=resolution,
+            ortho_resolution_m=positive_float(tc.get("ortho_resolution_m", 1.0), "terrain.ortho_resolution_m"),
+            relief_resolution_m=relief,
+            cache_dir=text(tc.get("cache_dir"), "terrain.cache_dir", allow_none=True),
+            dsm=dsm,
+            oversample=oversample,
+            allow_remote=boolean(tc.get("allow_remote", False), "terrain.allow_remote"),
         )
 
 
@@ -131,7 +147,8 @@ class Settings:
 
     @classmethod
     def from_cfg(cls, cfg: DictConfig) -> Settings:
-        is_mission = cfg.trajectory.get("name") == "mission"
+        traj = cfg.trajectory
+        is_mission = text(traj.get("name"), "trajectory.name") == "mission"
         rate, row_rate = _rates(cfg)
         rc = cfg.get("render")
         output = _output(cfg.output)
@@ -139,15 +156,17 @@ class Settings:
         sensors = suite.SuiteConfig.from_cfg(cfg.sensors, rate, row_rate)
         fps = output["flights_per_shard"]
         physics["batch_size"] = max(fps, physics["batch_size"] // fps * fps)  # whole shards per batch
+        # The placement limits are checked for every job; a mission job does not use them.
+        placement_cfg = placement.PlacementConfig.from_cfg(traj)
         out = cls(
             seed=prng.check_seed(cfg.seed),  # 0 ≤ seed < 2**32: the PRNG seed is a uint32
             terrain=TerrainSource.from_cfg(cfg.terrain),
-            **_length(cfg.trajectory, is_mission),
+            **_length(traj, is_mission),
             **physics,
             **output,
-            num_flights=positive_int(cfg.trajectory.num_flights, "trajectory.num_flights"),
-            first_flight_id=_first_flight_id(cfg.trajectory),
-            placement=None if is_mission else placement.PlacementConfig.from_cfg(cfg.trajectory),
+            num_flights=positive_int(traj.num_flights, "trajectory.num_flights"),
+            first_flight_id=_first_flight_id(traj),
+            placement=None if is_mission else placement_cfg,
             mission=MissionConfig.from_cfg(cfg.get("mission")) if is_mission else None,
             vehicle=quadrotor.QuadrotorParams.from_cfg(cfg.vehicle),
             controller=ctl.ControllerConfig.from_cfg(cfg.controller),
@@ -167,14 +186,16 @@ class Settings:
                 f"trajectory.first_flight_id + num_flights must stay below 2**32 (flight ids are uint32 in the "
                 f"PRNG); the last flight id would be {last}"
             )
+        _check_index_range(out, placement_cfg)
+        _check_evaluate(cfg.get("evaluate"))
         return out
 
 
 def _estimator(cfg, sensors) -> EstimatorConfig | None:
     e = cfg.get("estimator") or {}
-    if bool(e.get("enabled", True)):
+    if boolean(e.get("enabled", True), "estimator.enabled"):
         return EstimatorConfig.from_cfg(e, sensors)
-    if str(cfg.controller.get("feedback", "estimate")) == "estimate":
+    if _feedback(cfg.controller) == "estimate":
         raise ConfigError(
             "estimator.enabled=false leaves nothing for controller.feedback=estimate to fly on; "
             "set controller.feedback=truth as well"
@@ -183,10 +204,17 @@ def _estimator(cfg, sensors) -> EstimatorConfig | None:
 
 
 def _feedback(c) -> str:
-    fb = str(c.get("feedback", "estimate"))
-    if fb not in FEEDBACKS:
-        raise ConfigError(f"controller.feedback must be one of {', '.join(FEEDBACKS)}, got {fb!r}")
-    return fb
+    return choice(c.get("feedback", "estimate"), "controller.feedback", FEEDBACKS)
+
+
+def _check_evaluate(ev) -> None:
+    """The ``evaluate`` group is checked with the job (``evaluate.after_generate`` runs it after the
+    dataset is written: a bad value must not wait until then)."""
+    if ev is None:
+        return
+    from rfodg_jax.evaluation.config import EvalConfig
+
+    EvalConfig.from_cfg(ev)
 
 
 def _optional_positive_int(v, name: str) -> int | None:
@@ -212,11 +240,55 @@ def _length(t, is_mission: bool) -> dict:
     return {"duration_s": duration, "loops": loops, "distance_m": distance}
 
 
+INDEX_LIMIT = 2**31  # row and physics-step indices are int32 in the rollout (and the sensor clocks' counters)
+
+
+def _longest_flight(s: Settings, pc: placement.PlacementConfig) -> tuple[float, str]:
+    """(an upper bound on a flight's seconds, the settings it comes from) before anything is placed."""
+    if s.mission is not None:
+        cap = s.mission.max_duration_s
+        if s.duration_s is not None and s.duration_s < cap:
+            return s.duration_s, f"trajectory.duration_s={s.duration_s:g}"
+        return cap, f"mission.max_duration_s={cap:g} (the longest mission flight allowed)"
+    if s.duration_s is not None:
+        return s.duration_s, f"trajectory.duration_s={s.duration_s:g}"
+    r_max, v_min = pc.radius_m[1], pc.speed_mps[0]
+    if s.loops is not None:  # a loop takes 2π/ω = 2π r / (r·ω) s
+        return s.loops * 2 * math.pi * r_max / v_min, (
+            f"trajectory.loops={s.loops:g} (× 2π × radius_m {r_max:g} / speed_mps {v_min:g}: the widest, slowest loop)"
+        )
+    d_max = s.distance_m[1]  # the path covers at least r·ω per unit of ωt, less a partial loop
+    return (d_max + 2 * math.pi * r_max) / v_min, (
+        f"trajectory.distance_m up to {d_max:g} m (at speed_mps {v_min:g} with radius_m {r_max:g})"
+    )
+
+
+def _check_index_range(s: Settings, pc: placement.PlacementConfig) -> None:
+    """Refuse flights whose row or physics-step index would overflow int32 (a size the disk check
+    could never see: the indices would wrap and the rows repeat)."""
+    seconds, what = _longest_flight(s, pc)
+    clocks = s.sensors.clocks
+    d, n = max(c.d for c in clocks), max(c.n for c in clocks)
+
+    def worst_index(rows: int) -> int:
+        # the last chunk runs to a whole chunk; a sensor clock counts (step + 1)·d + n − 1
+        steps = (rows + s.chunk_rows) * s.substeps
+        return max(rows, (steps + 1) * d + n)
+
+    rows = math.floor(seconds * s.row_rate_hz + 1e-6) + 1
+    if worst_index(rows) < INDEX_LIMIT:
+        return
+    max_rows = ((INDEX_LIMIT - 1 - n) // d - 1) // s.substeps - s.chunk_rows
+    max_s = (max_rows - 1) / s.row_rate_hz
+    raise ConfigError(
+        f"{what} makes up to {rows:.4g} rows per flight at output.row_rate_hz={s.row_rate_hz:g} "
+        f"({rows * s.substeps:.4g} physics steps at physics.rate_hz={s.physics_rate_hz:g}); row and step "
+        f"indices are int32 (< 2**31), so a flight must stay under {max_s:.6g} s"
+    )
+
+
 def _first_flight_id(t) -> int:
-    first = t.get("first_flight_id", 0)
-    if not isinstance(first, int) or first < 0:
-        raise ConfigError(f"trajectory.first_flight_id must be an integer ≥ 0, got {first!r}")
-    return first
+    return nonneg_int(t.get("first_flight_id", 0), "trajectory.first_flight_id")
 
 
 def _rates(cfg) -> tuple[float, float]:
@@ -229,16 +301,14 @@ def _rates(cfg) -> tuple[float, float]:
 
 
 def _physics(ph, row_rate: float) -> dict:
-    contact = bool(ph.terrain_contact)
+    contact = boolean(ph.get("terrain_contact", False), "physics.terrain_contact")
     touch_tol = ph.get("touch_tolerance_m")
     if touch_tol is None:
         # Every crash check now tests the surface the physics has (MuJoCo's triangles with contact),
         # so no slack is needed: a sphere resting on the terrain is in contact (dist < 0).
         touch_tol = 0.0
-    touch_tol = float(touch_tol)
-    if not (math.isfinite(touch_tol) and touch_tol >= 0):
-        raise ConfigError(f"physics.touch_tolerance_m must be ≥ 0, got {touch_tol}")
-    engine = str(ph.get("engine", "mjx"))
+    touch_tol = nonneg_float(touch_tol, "physics.touch_tolerance_m")
+    engine = choice(ph.get("engine", "mjx"), "physics.engine", engines.ENGINES)
     if not engines.get(engine).HAS_TERRAIN_CONTACT and contact:
         raise ConfigError(
             f"physics.engine={engine} has no terrain contact (it is MJX's); set "
@@ -250,21 +320,44 @@ def _physics(ph, row_rate: float) -> dict:
         "engine": engine,
         "batch_size": positive_int(ph.batch_size, "physics.batch_size"),
         "chunk_rows": max(1, int(round(positive_float(ph.chunk_s, "physics.chunk_s") * row_rate))),
-        "shard": bool(ph.get("shard", True)),
+        "shard": boolean(ph.get("shard", True), "physics.shard"),
     }
+
+
+# What pyarrow.parquet.write_table takes as ``compression`` (any case); "uncompressed" is read as "none".
+PARQUET_CODECS = ("zstd", "snappy", "gzip", "brotli", "lz4", "lz4_raw", "none")
+
+
+def _compression(v) -> str:
+    """``output.compression`` as a Parquet codec this pyarrow build can write."""
+    name = v.lower() if isinstance(v, str) else None
+    if name == "uncompressed":
+        name = "none"
+    if name not in PARQUET_CODECS:
+        raise ConfigError(f"output.compression must be a Parquet codec, one of {', '.join(PARQUET_CODECS)}; got {v!r}")
+    if name != "none":
+        import pyarrow as pa
+
+        if not pa.Codec.is_available(name):
+            have = [c for c in PARQUET_CODECS if c == "none" or pa.Codec.is_available(c)]
+            raise ConfigError(
+                f"output.compression={v}: this pyarrow build has no {name} codec; it has {', '.join(have)}"
+            )
+    return name
 
 
 def _output(out) -> dict:
     fps = positive_int(out.flights_per_shard, "output.flights_per_shard")
-    workers = out.get("shard_workers", 0)
-    workers = positive_int(workers, "output.shard_workers") if workers else max(1, min(8, (os.cpu_count() or 1) // 4))
-    if out.dir is None or str(out.dir).strip() == "":
-        raise ConfigError("output.dir must name a folder")
+    workers = nonneg_int(out.get("shard_workers", 0), "output.shard_workers")
+    workers = workers or max(1, min(8, (os.cpu_count() or 1) // 4))
+    if out.dir is None or not isinstance(out.dir, str) or out.dir.strip() == "":
+        raise ConfigError(f"output.dir must name a folder, got {out.dir!r}")
+    positive_int(out.get("sweep_flight_id_stride", 1_000_000), "output.sweep_flight_id_stride")
     return {
         "flights_per_shard": fps,
         "shard_workers": workers,
         "out_dir": Path(str(out.dir)).expanduser().resolve(),
-        "overwrite": bool(out.overwrite),
-        "progress": bool(out.get("progress", True)),
-        "compression": str(out.compression),
+        "overwrite": boolean(out.get("overwrite", False), "output.overwrite"),
+        "progress": boolean(out.get("progress", True), "output.progress"),
+        "compression": _compression(out.get("compression", "zstd")),
     }

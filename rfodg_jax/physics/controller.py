@@ -16,6 +16,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from rfodg_jax.core.config import boolean, positive_float
 from rfodg_jax.core.constants import GRAVITY_MPS2
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.math3d import quat_to_rot, vee
@@ -40,8 +41,8 @@ class ControllerConfig:
     def from_cfg(cls, c) -> ControllerConfig:
         gains = [f.name for f in dataclasses.fields(cls) if f.type in (float, "float")]
         out = cls(
-            **{n: float(c[n]) for n in gains if n in c},
-            drag_feedforward=bool(c.get("drag_feedforward", True)),
+            **{n: positive_float(c[n], f"controller.{n}") for n in gains if n in c},
+            drag_feedforward=boolean(c.get("drag_feedforward", True), "controller.drag_feedforward"),
         )
         for n in gains:
             v = getattr(out, n)

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.core.config import read_number
+from rfodg_jax.core.config import boolean, choice, read_number
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.math3d import so3_exp
 from rfodg_jax.core.pytree import pytree_dataclass
@@ -76,8 +76,10 @@ class VariabilityConfig:
 
     @classmethod
     def from_cfg(cls, c) -> VariabilityConfig:
-        if c is None or not bool(c.get("enabled", False)):
+        if c is None:
             return cls()
+        # every value is checked, even when off (the nominal vehicle flies: the defaults)
+        enabled = boolean(c.get("enabled", False), "vehicle.variability.enabled")
         vals = {}
         for name in SPREADS:
             vals[name] = read_number(c, name, 0.0, "vehicle.variability", positive=False)
@@ -86,10 +88,8 @@ class VariabilityConfig:
                 raise ConfigError(
                     f"vehicle.variability.{name} must be < 50 (±{vals[name]}% is no longer one vehicle type)"
                 )
-        cal = str(c.get("calibration", "nominal"))
-        if cal not in CALIBRATIONS:
-            raise ConfigError(f"vehicle.variability.calibration must be one of {CALIBRATIONS}, got {cal!r}")
-        return cls(True, **vals, calibration=cal)
+        cal = choice(c.get("calibration", "nominal"), "vehicle.variability.calibration", CALIBRATIONS)
+        return cls(True, **vals, calibration=cal) if enabled else cls()
 
     def manifest(self) -> dict:
         d = dataclasses.asdict(self)

@@ -15,6 +15,7 @@ import math
 import mujoco
 import numpy as np
 
+from rfodg_jax.core.config import finite_vector, nonneg_float, positive_float
 from rfodg_jax.core.constants import GRAVITY_MPS2
 from rfodg_jax.core.errors import ConfigError
 
@@ -43,36 +44,26 @@ class QuadrotorParams:
 
     @classmethod
     def from_cfg(cls, v) -> QuadrotorParams:
-        p = cls(
-            mass_kg=float(v.mass_kg),
-            inertia_kgm2=tuple(float(x) for x in v.inertia_kgm2),
-            arm_length_m=float(v.arm_length_m),
-            max_thrust_per_rotor_n=float(v.max_thrust_per_rotor_n),
-            yaw_moment_coeff_m=float(v.yaw_moment_coeff_m),
-            motor_time_constant_s=float(v.motor_time_constant_s),
-            collision_radius_m=float(v.collision_radius_m),
-            body_half_size_m=tuple(float(x) for x in v.body_half_size_m),
-            thrust_coeff_n_per_radps2=float(v.thrust_coeff_n_per_radps2),
-            rotor_drag_coeff=float(v.rotor_drag_coeff),
-            body_drag_linear_n_per_mps=tuple(float(x) for x in v.body_drag_linear_n_per_mps),
-            body_drag_quadratic_n_per_mps2=tuple(float(x) for x in v.body_drag_quadratic_n_per_mps2),
+        get = lambda name: v.get(name, getattr(cls, name))
+        pos = lambda name: positive_float(get(name), f"vehicle.{name}")
+        nonneg = lambda name: nonneg_float(get(name), f"vehicle.{name}")
+        vec3 = lambda name, positive, what: finite_vector(
+            get(name), f"vehicle.{name}", 3, lo=0.0, lo_open=positive, what=what
         )
-        for name in ("mass_kg", "arm_length_m", "max_thrust_per_rotor_n", "yaw_moment_coeff_m", "collision_radius_m"):
-            val = getattr(p, name)
-            if not (math.isfinite(val) and val > 0):
-                raise ConfigError(f"vehicle.{name} must be a positive number, got {val}")
-        if len(p.inertia_kgm2) != 3 or not all(math.isfinite(x) and x > 0 for x in p.inertia_kgm2):
-            raise ConfigError(f"vehicle.inertia_kgm2 must be three positive numbers, got {list(p.inertia_kgm2)}")
-        if not (math.isfinite(p.thrust_coeff_n_per_radps2) and p.thrust_coeff_n_per_radps2 > 0):
-            raise ConfigError(f"vehicle.thrust_coeff_n_per_radps2 must be > 0, got {p.thrust_coeff_n_per_radps2}")
-        if not (math.isfinite(p.rotor_drag_coeff) and p.rotor_drag_coeff >= 0):
-            raise ConfigError(f"vehicle.rotor_drag_coeff must be ≥ 0, got {p.rotor_drag_coeff}")
-        for name in ("body_drag_linear_n_per_mps", "body_drag_quadratic_n_per_mps2"):
-            val = getattr(p, name)
-            if len(val) != 3 or not all(math.isfinite(x) and x >= 0 for x in val):
-                raise ConfigError(f"vehicle.{name} must be three numbers ≥ 0 (body x, y, z), got {list(val)}")
-        if not p.motor_time_constant_s >= 0:
-            raise ConfigError(f"vehicle.motor_time_constant_s must be ≥ 0, got {p.motor_time_constant_s}")
+        p = cls(
+            mass_kg=pos("mass_kg"),
+            inertia_kgm2=vec3("inertia_kgm2", True, "principal moments about body x, y, z"),
+            arm_length_m=pos("arm_length_m"),
+            max_thrust_per_rotor_n=pos("max_thrust_per_rotor_n"),
+            yaw_moment_coeff_m=pos("yaw_moment_coeff_m"),
+            motor_time_constant_s=nonneg("motor_time_constant_s"),
+            collision_radius_m=pos("collision_radius_m"),
+            body_half_size_m=vec3("body_half_size_m", True, "body x, y, z"),
+            thrust_coeff_n_per_radps2=pos("thrust_coeff_n_per_radps2"),
+            rotor_drag_coeff=nonneg("rotor_drag_coeff"),
+            body_drag_linear_n_per_mps=vec3("body_drag_linear_n_per_mps", False, "body x, y, z"),
+            body_drag_quadratic_n_per_mps2=vec3("body_drag_quadratic_n_per_mps2", False, "body x, y, z"),
+        )
         if 4 * p.max_thrust_per_rotor_n <= p.mass_kg * GRAVITY_MPS2 * 1.2:
             raise ConfigError(
                 f"vehicle: 4 × max_thrust_per_rotor_n = {4 * p.max_thrust_per_rotor_n:.1f} N cannot lift "

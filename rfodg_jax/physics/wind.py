@@ -42,7 +42,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.core.config import read_number, read_range
+from rfodg_jax.core.config import boolean, choice, read_number, read_range
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.pytree import pytree_dataclass
 
@@ -74,8 +74,10 @@ class WindConfig:
 
     @classmethod
     def from_cfg(cls, c) -> WindConfig:
-        if c is None or not bool(c.get("enabled", False)):
+        if c is None:
             return cls()
+        # every value is checked, even with the wind off (which flies still air: the defaults)
+        enabled = boolean(c.get("enabled", False), "environment.wind.enabled")
 
         def rng(name, lo_ok=0.0):
             return read_range(c, name, getattr(cls, name), "environment.wind", lo_ok, strict=False)
@@ -83,11 +85,8 @@ class WindConfig:
         def num(name, positive=False):
             return read_number(c, name, getattr(cls, name), "environment.wind", positive)
 
-        prof, turb = str(c.get("profile", "constant")), str(c.get("turbulence", "none"))
-        if prof not in PROFILES:
-            raise ConfigError(f"environment.wind.profile must be one of {PROFILES}, got {prof!r}")
-        if turb not in W20_MPS:
-            raise ConfigError(f"environment.wind.turbulence must be one of {tuple(W20_MPS)}, got {turb!r}")
+        prof = choice(c.get("profile", "constant"), "environment.wind.profile", PROFILES)
+        turb = choice(c.get("turbulence", "none"), "environment.wind.turbulence", W20_MPS)
         out = cls(
             True,
             rng("speed_mps"),
@@ -103,7 +102,7 @@ class WindConfig:
             rng("gust_duration_s", 1e-3),
         )
         gust_slots(out)  # a clear error now for gusts that overlap beyond the window
-        return out
+        return out if enabled else cls()
 
     def manifest(self) -> dict:
         d = dataclasses.asdict(self)

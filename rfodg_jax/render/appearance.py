@@ -16,6 +16,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from rfodg_jax.core.config import boolean, finite_float, finite_vector
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.pytree import pytree_dataclass
 
@@ -58,29 +59,19 @@ class AppearanceConfig:
         on, ranges = {}, []
         for comp, params in _PARAMS.items():
             cc = c.get(comp) if c is not None else None
-            on[comp] = bool(cc.get("enabled", False)) if cc is not None else False
-            if not on[comp]:
-                continue
+            key = f"render.appearance.{comp}"
+            on[comp] = boolean(cc.get("enabled", False), f"{key}.enabled") if cc is not None else False
             for name in params:
-                r = cc.get(name)
-                try:
-                    lo, hi = (float(v) for v in r)
-                except (TypeError, ValueError):
-                    raise ConfigError(f"render.appearance.{comp}.{name} must be a range [lo, hi], got {r!r}") from None
-                a, b = _CHECKS[name]
-                if not (a <= lo <= hi <= b):
-                    raise ConfigError(
-                        f"render.appearance.{comp}.{name} must satisfy {a} ≤ lo ≤ hi ≤ {b}, got [{lo}, {hi}]"
-                    )
-                ranges.append((name, (lo, hi)))
-        amb = float(c.get("sun", {}).get("ambient", 0.35)) if c is not None else 0.35
-        if not 0.0 <= amb <= 1.0:
-            raise ConfigError(f"render.appearance.sun.ambient must be in [0, 1], got {amb}")
-        haze_rgb = tuple(
-            float(v) for v in (c.get("haze", {}).get("rgb", cls.haze_rgb) if c is not None else cls.haze_rgb)
-        )
-        if len(haze_rgb) != 3 or not all(0 <= v <= 1 for v in haze_rgb):
-            raise ConfigError("render.appearance.haze.rgb must be three values in [0, 1]")
+                # a component that is off is checked too, where it sets a range (its defaults are valid)
+                if cc is None or (not on[comp] and cc.get(name) is None):
+                    continue
+                lo, hi = _range(cc.get(name), f"{key}.{name}", *_CHECKS[name])
+                if on[comp]:
+                    ranges.append((name, (lo, hi)))
+        sun = (c.get("sun") if c is not None else None) or {}
+        amb = finite_float(sun.get("ambient", 0.35), "render.appearance.sun.ambient", 0.0, 1.0)
+        haze = (c.get("haze") if c is not None else None) or {}
+        haze_rgb = finite_vector(haze.get("rgb", cls.haze_rgb), "render.appearance.haze.rgb", 3, 0.0, 1.0, what="r g b")
         return cls(**on, ranges=tuple(ranges), sun_ambient=amb, haze_rgb=haze_rgb)
 
     @property
@@ -96,6 +87,16 @@ class AppearanceConfig:
         out["sun"]["ambient"] = self.sun_ambient
         out["haze"]["rgb"] = list(self.haze_rgb)
         return out
+
+
+def _range(r, key: str, a: float, b: float) -> tuple:
+    """A drawn range [lo, hi] with a ≤ lo ≤ hi ≤ b."""
+    if isinstance(r, (str, bytes)) or not hasattr(r, "__len__") or len(r) != 2:
+        raise ConfigError(f"{key} must be a range [lo, hi], got {r!r}")
+    lo, hi = (finite_float(v, key) for v in r)
+    if not (a <= lo <= hi <= b):
+        raise ConfigError(f"{key} must satisfy {a} ≤ lo ≤ hi ≤ {b}, got [{lo}, {hi}]")
+    return lo, hi
 
 
 @pytree_dataclass

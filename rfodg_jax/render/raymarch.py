@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfodg_jax.core import prng
-from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.config import boolean, choice, finite_float, finite_vector, integer
 from rfodg_jax.core.heightfield import Heightfield, height_at, ray_cast, slab_limits
 from rfodg_jax.core.math3d import quat_from_rotvec, quat_mul, quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
@@ -69,30 +69,14 @@ class RenderConfig:
 
         def num(name, lo, hi, kind=float):
             v = c.get(name, getattr(cls, name))
-            try:
-                x = kind(v)
-            except (TypeError, ValueError):
-                raise ConfigError(f"render.{name} must be a number, got {v!r}") from None
-            if kind is int and x != v:
-                raise ConfigError(f"render.{name} must be an integer, got {v!r}")
-            if not (lo <= x <= hi):
-                raise ConfigError(f"render.{name} must be in [{lo}, {hi}], got {v!r}")
-            return x
+            return (integer if kind is int else finite_float)(v, f"render.{name}", lo, hi)
 
-        march = str(c.get("march", "auto"))
-        if march not in MARCH_MODES:
-            raise ConfigError(f"render.march must be one of {', '.join(MARCH_MODES)}, got {march!r}")
-        texture_filter = str(c.get("texture_filter", cls.texture_filter))
-        if texture_filter not in TEXTURE_FILTERS:
-            raise ConfigError(
-                f"render.texture_filter must be one of {', '.join(TEXTURE_FILTERS)}, got {texture_filter!r}"
-            )
-        sky = tuple(float(v) for v in c.get("sky_rgb", cls.sky_rgb))
-        if len(sky) != 3 or not all(0 <= v <= 1 for v in sky):
-            raise ConfigError("render.sky_rgb must be three values in [0, 1]")
+        march = choice(c.get("march", "auto"), "render.march", MARCH_MODES)
+        texture_filter = choice(c.get("texture_filter", cls.texture_filter), "render.texture_filter", TEXTURE_FILTERS)
+        sky = finite_vector(c.get("sky_rgb", cls.sky_rgb), "render.sky_rgb", 3, 0.0, 1.0, what="r g b")
         return cls(
-            enabled=bool(c.get("enabled", True)),
-            depth=bool(c.get("depth", False)),
+            enabled=boolean(c.get("enabled", True), "render.enabled"),
+            depth=boolean(c.get("depth", False), "render.depth"),
             depth_scale_m=num("depth_scale_m", 1e-6, 10.0),
             march_steps=num("march_steps", 8, 100000, int),
             refine_steps=num("refine_steps", 0, 64, int),

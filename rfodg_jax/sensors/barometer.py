@@ -18,6 +18,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from rfodg_jax.core.config import boolean, finite_float, nonneg_float, positive_float
 from rfodg_jax.core.constants import (
     ISA_G0_MPS2,
     ISA_LAPSE_K_PER_M,
@@ -27,7 +28,6 @@ from rfodg_jax.core.constants import (
     ISA_R_GAS_J_PER_MOL_K,
     ISA_T0_K,
 )
-from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.truth import Truth
@@ -60,19 +60,23 @@ class BaroConfig:
 
     @classmethod
     def from_cfg(cls, c) -> BaroConfig:
-        s, d = float(c.altitude_noise_sigma_m), float(c.drift_pa_per_sqrt_s)
-        if not (math.isfinite(s) and s >= 0):
-            raise ConfigError(f"sensors.baro.altitude_noise_sigma_m must be ≥ 0, got {s}")
-        if not (math.isfinite(d) and d >= 0):
-            raise ConfigError(f"sensors.baro.drift_pa_per_sqrt_s must be ≥ 0, got {d}")
-        dt, p = float(c.temperature_offset_k), float(c.sea_level_pressure_pa)
-        if not (-80 < dt < 80) or not (80000 < p < 110000):
-            raise ConfigError(f"sensors.baro: temperature_offset_k {dt} or sea_level_pressure_pa {p} out of range")
-        cp = float(c.get("dynamic_pressure_coefficient", 0.0))
-        if not (math.isfinite(cp) and -2.0 <= cp <= 2.0):
-            raise ConfigError(f"sensors.baro.dynamic_pressure_coefficient must be in [-2, 2], got {cp}")
+        s = nonneg_float(c.altitude_noise_sigma_m, "sensors.baro.altitude_noise_sigma_m")
+        d = nonneg_float(c.drift_pa_per_sqrt_s, "sensors.baro.drift_pa_per_sqrt_s")
+        key = "sensors.baro.temperature_offset_k"
+        dt = finite_float(c.get("temperature_offset_k", 0.0), key, -80.0, 80.0, lo_open=True, hi_open=True)
+        key = "sensors.baro.sea_level_pressure_pa"
+        p = finite_float(c.get("sea_level_pressure_pa", 101325.0), key, 80000.0, 110000.0, lo_open=True, hi_open=True)
+        key = "sensors.baro.dynamic_pressure_coefficient"
+        cp = finite_float(c.get("dynamic_pressure_coefficient", 0.0), key, -2.0, 2.0)
         return cls(
-            float(c.rate_hz), bool(c.noise), s, d, dt, p, DropoutConfig.from_cfg(c.get("dropout"), "sensors.baro"), cp
+            positive_float(c.rate_hz, "sensors.baro.rate_hz"),
+            boolean(c.get("noise", True), "sensors.baro.noise"),
+            s,
+            d,
+            dt,
+            p,
+            DropoutConfig.from_cfg(c.get("dropout"), "sensors.baro"),
+            cp,
         )
 
     def manifest(self) -> dict:

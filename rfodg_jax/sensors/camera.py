@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from rfodg_jax.core.config import boolean, finite_float, finite_vector, positive_float, positive_int
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.sensors.mount import Mount
 
@@ -35,14 +36,12 @@ class CameraConfig:
 
     @classmethod
     def from_cfg(cls, c, row_rate_hz: float) -> CameraConfig:
-        enabled = bool(c.get("enabled", True))
+        enabled = boolean(c.get("enabled", True), "sensors.camera.enabled")
         n, rate = c.get("every_n_rows"), c.get("rate_hz")
         if (n is None) == (rate is None):
             raise ConfigError("sensors.camera: set exactly one of rate_hz and every_n_rows (the other to null)")
         if rate is not None:
-            rate = float(rate)
-            if not rate > 0:
-                raise ConfigError(f"sensors.camera.rate_hz must be > 0, got {rate}")
+            rate = positive_float(rate, "sensors.camera.rate_hz")
             ratio = row_rate_hz / rate
             if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
                 raise ConfigError(
@@ -50,15 +49,14 @@ class CameraConfig:
                     "so every frame sits on a row"
                 )
             n = int(round(ratio))
-        if not isinstance(n, int) or n < 1:
-            raise ConfigError(f"sensors.camera.every_n_rows must be a positive integer, got {n!r}")
-        w, h = int(c.width), int(c.height)
-        fx, fy, cx, cy = (float(c[k]) for k in ("fx", "fy", "cx", "cy"))
-        if w < 1 or h < 1 or not (fx > 0 and fy > 0):
-            raise ConfigError(f"sensors.camera: width/height must be ≥ 1 and fx, fy > 0, got {w}×{h}, {fx}, {fy}")
-        dist = tuple(float(v) for v in c.get("distortion", (0.0,) * 5))
-        if len(dist) != 5:
-            raise ConfigError("sensors.camera.distortion must be the 5 plumb_bob coefficients k1 k2 t1 t2 k3")
+        n = positive_int(n, "sensors.camera.every_n_rows")
+        w, h = positive_int(c.width, "sensors.camera.width"), positive_int(c.height, "sensors.camera.height")
+        fx, fy = positive_float(c.fx, "sensors.camera.fx"), positive_float(c.fy, "sensors.camera.fy")
+        # the principal point lies in the image: 0 ≤ cx ≤ width, 0 ≤ cy ≤ height (pixel edges)
+        cx, cy = finite_float(c.cx, "sensors.camera.cx", 0, w), finite_float(c.cy, "sensors.camera.cy", 0, h)
+        dist = finite_vector(
+            c.get("distortion", (0.0,) * 5), "sensors.camera.distortion", 5, what="plumb_bob k1 k2 t1 t2 k3"
+        )
         return cls(enabled, n, w, h, fx, fy, cx, cy, dist, Mount.from_cfg(c.mount, "camera_link", "sensors.camera"))
 
     @property

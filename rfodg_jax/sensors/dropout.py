@@ -8,12 +8,11 @@ At each sample outside an outage, a new one starts with probability ``rate_per_s
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.config import nonneg_float, read_range
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,12 +24,8 @@ class DropoutConfig:
     def from_cfg(cls, c, where: str) -> DropoutConfig:
         if c is None:
             return cls()
-        rate = float(c.get("rate_per_s", 0.0))
-        dur = tuple(float(v) for v in c.get("duration_s", cls.duration_s))
-        if not (math.isfinite(rate) and rate >= 0):
-            raise ConfigError(f"{where}.dropout.rate_per_s must be ≥ 0, got {rate}")
-        if len(dur) != 2 or not (0 < dur[0] <= dur[1]):
-            raise ConfigError(f"{where}.dropout.duration_s must be [low, high] with 0 < low ≤ high, got {list(dur)}")
+        rate = nonneg_float(c.get("rate_per_s", 0.0), f"{where}.dropout.rate_per_s")
+        dur = read_range(c, "duration_s", cls.duration_s, f"{where}.dropout", low=0.0)  # 0 < low ≤ high
         return cls(rate, dur)
 
 

@@ -16,7 +16,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.config import boolean, nonneg_float, positive_float, probability
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.mount import Mount
@@ -36,19 +36,13 @@ class GpsConfig:
 
     @classmethod
     def from_cfg(cls, c) -> GpsConfig:
-        h, v, f, tau = (
-            float(c[k]) for k in ("horizontal_sigma_m", "vertical_sigma_m", "correlated_fraction", "correlation_time_s")
-        )
-        for k, x in (("horizontal_sigma_m", h), ("vertical_sigma_m", v)):
-            if not (math.isfinite(x) and x >= 0):
-                raise ConfigError(f"sensors.gps.{k} must be ≥ 0, got {x}")
-        if not (0.0 <= f <= 1.0):
-            raise ConfigError(f"sensors.gps.correlated_fraction must be in [0, 1], got {f}")
-        if not (math.isfinite(tau) and tau > 0):
-            raise ConfigError(f"sensors.gps.correlation_time_s must be > 0, got {tau}")
+        h = nonneg_float(c.horizontal_sigma_m, "sensors.gps.horizontal_sigma_m")
+        v = nonneg_float(c.vertical_sigma_m, "sensors.gps.vertical_sigma_m")
+        f = probability(c.correlated_fraction, "sensors.gps.correlated_fraction")
+        tau = positive_float(c.correlation_time_s, "sensors.gps.correlation_time_s")
         return cls(
-            float(c.rate_hz),
-            bool(c.noise),
+            positive_float(c.rate_hz, "sensors.gps.rate_hz"),
+            boolean(c.get("noise", True), "sensors.gps.noise"),
             h,
             v,
             f,

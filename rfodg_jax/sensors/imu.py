@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from rfodg_jax.core import prng
-from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.config import boolean, nonneg_float, positive_float
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors import vibration
 from rfodg_jax.sensors.dropout import DropoutConfig
@@ -44,7 +44,7 @@ class ImuConfig:
     @classmethod
     def from_cfg(cls, c) -> ImuConfig:
         vals = {
-            f: float(c[f])
+            f: nonneg_float(c[f], f"sensors.imu.{f}")
             for f in (
                 "accel_noise_sigma_mps2",
                 "gyro_noise_sigma_radps",
@@ -54,12 +54,9 @@ class ImuConfig:
                 "gyro_bias_random_walk_radps_per_sqrt_s",
             )
         }
-        for k, v in vals.items():
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"sensors.imu.{k} must be ≥ 0, got {v}")
         return cls(
-            float(c.rate_hz),
-            bool(c.noise),
+            positive_float(c.rate_hz, "sensors.imu.rate_hz"),
+            boolean(c.get("noise", True), "sensors.imu.noise"),
             **vals,
             mount=Mount.from_cfg(c.mount, "imu_link", "sensors.imu"),
             dropout=DropoutConfig.from_cfg(c.get("dropout"), "sensors.imu"),

@@ -9,11 +9,11 @@ is the first crossing with the surface h(x, y) found by :func:`rfodg_jax.core.he
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 
+from rfodg_jax.core.config import boolean, integer, nonneg_float, positive_float
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import Heightfield, ray_cast
 from rfodg_jax.core.pytree import pytree_dataclass
@@ -35,19 +35,17 @@ class LidarConfig:
 
     @classmethod
     def from_cfg(cls, c) -> LidarConfig:
-        s, lo, hi = float(c.range_noise_sigma_m), float(c.min_range_m), float(c.max_range_m)
-        if not (math.isfinite(s) and s >= 0):
-            raise ConfigError(f"sensors.lidar.range_noise_sigma_m must be ≥ 0, got {s}")
-        if not (0 <= lo < hi and math.isfinite(hi)):
+        s = nonneg_float(c.range_noise_sigma_m, "sensors.lidar.range_noise_sigma_m")
+        lo = nonneg_float(c.min_range_m, "sensors.lidar.min_range_m")
+        hi = positive_float(c.max_range_m, "sensors.lidar.max_range_m")
+        if not lo < hi:
             raise ConfigError(
                 f"sensors.lidar range limits must satisfy 0 ≤ min_range_m < max_range_m, got [{lo}, {hi}]"
             )
-        steps = int(c.get("march_steps", 128))
-        if steps < 8:
-            raise ConfigError(f"sensors.lidar.march_steps must be ≥ 8, got {steps}")
+        steps = integer(c.get("march_steps", 128), "sensors.lidar.march_steps", 8)
         return cls(
-            float(c.rate_hz),
-            bool(c.noise),
+            positive_float(c.rate_hz, "sensors.lidar.rate_hz"),
+            boolean(c.get("noise", True), "sensors.lidar.noise"),
             s,
             lo,
             hi,

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
-from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.config import finite_vector
 from rfodg_jax.core.math3d import rpy_to_matrix
 
 
@@ -20,10 +19,8 @@ class Mount:
 
     @classmethod
     def from_cfg(cls, c, child: str, where: str, parent: str = "base_link") -> Mount:
-        t = tuple(float(v) for v in c.get("translation_m", (0.0, 0.0, 0.0)))
-        r = tuple(float(v) for v in c.get("rpy_rad", (0.0, 0.0, 0.0)))
-        if len(t) != 3 or len(r) != 3 or not all(math.isfinite(v) for v in t + r):
-            raise ConfigError(f"{where}.mount needs translation_m and rpy_rad of three finite numbers each")
+        t = finite_vector(c.get("translation_m", (0.0, 0.0, 0.0)), f"{where}.mount.translation_m", 3, what="x y z")
+        r = finite_vector(c.get("rpy_rad", (0.0, 0.0, 0.0)), f"{where}.mount.rpy_rad", 3, what="roll pitch yaw")
         return cls(parent, child, t, r)
 
     @property

@@ -90,7 +90,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from rfodg_jax.core.config import read_number
+from rfodg_jax.core.config import boolean, finite_vector, read_number
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.pytree import pytree_dataclass
 
@@ -143,13 +143,7 @@ class VibrationConfig:
 
         def vec(k):
             v = c.get(k, getattr(d, k))
-            try:
-                v = tuple(float(x) for x in (v if v is not None else ()))
-            except (TypeError, ValueError):
-                raise ConfigError(f"{at}.{k} must be a list of numbers, got {v!r}") from None
-            if not all(math.isfinite(x) and x >= 0 for x in v):
-                raise ConfigError(f"{at}.{k} must be amplitudes ≥ 0 (one per harmonic 1, 2, ...), got {list(v)}")
-            return v
+            return finite_vector(() if v is None else v, f"{at}.{k}", lo=0.0, what="one per harmonic 1, 2, ...")
 
         def integer(k, allowed=None):
             v = c.get(k, getattr(d, k))
@@ -158,15 +152,9 @@ class VibrationConfig:
                 raise ConfigError(f"{at}.{k} must be {want}, got {v!r}")
             return int(v)
 
-        enabled = c.get("enabled", d.enabled)
-        if not isinstance(enabled, bool):
-            raise ConfigError(f"{at}.enabled must be true or false, got {enabled!r}")
-        band = c.get("noise_band_hz", d.noise_band_hz)
-        try:
-            band = tuple(float(x) for x in band)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{at}.noise_band_hz must be [low, high] in Hz, got {band!r}") from None
-        if len(band) != 2 or not all(math.isfinite(x) for x in band) or not (0 <= band[0] < band[1]):
+        enabled = boolean(c.get("enabled", d.enabled), f"{at}.enabled")
+        band = finite_vector(c.get("noise_band_hz", d.noise_band_hz), f"{at}.noise_band_hz", 2, what="low high, Hz")
+        if not (0 <= band[0] < band[1]):
             raise ConfigError(f"{at}.noise_band_hz must be [low, high] with 0 ≤ low < high, got {list(band)}")
         return cls(
             enabled=enabled,

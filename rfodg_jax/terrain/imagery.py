@@ -50,7 +50,7 @@ from rasterio.warp import reproject, transform_bounds
 from rasterio.windows import Window
 
 from rfodg_jax.core.errors import ConfigError, TerrainError
-from rfodg_jax.terrain.rasters import open_raster
+from rfodg_jax.terrain.rasters import open_raster, remote_kind
 
 if TYPE_CHECKING:
     from rfodg_jax.terrain.region import WorldGrid
@@ -268,9 +268,10 @@ class OrthoImage:
 # Opening and inspecting the files
 
 
-def _open(path):
-    """Open a raster and refuse what cannot be placed (missing, not a raster, no CRS, rotated)."""
-    return open_raster(path, "orthophoto")
+def _open(path, allow_remote: bool = False):
+    """Open a raster and refuse what cannot be placed (missing, not a raster, no CRS, rotated), or
+    what is not local unless ``allow_remote`` (terrain.allow_remote)."""
+    return open_raster(path, "orthophoto", allow_remote)
 
 
 def _same_grid(ds, grid: WorldGrid) -> bool:
@@ -307,10 +308,12 @@ class _Tile:
     window: tuple  # (r0, r1, c0, c1) of the target grid that the tile's footprint touches
     ratio: float  # source pixels per target pixel (the larger of the two axes)
     scale: tuple  # (x, y) target pixels per source pixel at the region's centre
+    allow_remote: bool = False  # terrain.allow_remote: reopened with the same policy
+    copyable: bool = True  # a local GeoTIFF: on the grid, its bytes can be the region's ortho.tif
 
 
-def _inspect(path: str, grid: WorldGrid) -> _Tile:
-    with _open(path) as ds:
+def _inspect(path: str, grid: WorldGrid, allow_remote: bool = False) -> _Tile:
+    with _open(path, allow_remote) as ds:
         on_grid = _same_grid(ds, grid)
         if on_grid:
             window, scale = (0, grid.ny, 0, grid.nx), (1.0, 1.0)
@@ -351,6 +354,9 @@ def _inspect(path: str, grid: WorldGrid) -> _Tile:
             window=window,
             ratio=1.0 / min(scale),
             scale=scale,
+            allow_remote=allow_remote,
+            # its bytes can be the region's ortho.tif only if it is a local GeoTIFF (not a VRT's XML)
+            copyable=ds.driver == "GTiff" and remote_kind(path) is None and not str(path).startswith("/vsi"),
         )
 
 
@@ -471,7 +477,7 @@ def _paste_tile(tile: _Tile, bands, grid: WorldGrid, out: np.ndarray, valid: np.
     fixed_scale = {}
     if min(tile.scale) < 0.95:
         fixed_scale = {"XSCALE": min(1.0, tile.scale[0]), "YSCALE": min(1.0, tile.scale[1])}
-    with _open(tile.path) as ds:
+    with _open(tile.path, tile.allow_remote) as ds:
         check_masks = not _all_valid(ds, bands)
         is_float = any(np.dtype(ds.dtypes[b - 1]).kind == "f" for b in bands)
         inv_src = ~ds.transform
@@ -590,7 +596,7 @@ def _stretch(out: np.ndarray, valid: np.ndarray, method: str, cfg: StretchConfig
 
 def _read_on_grid(t0: _Tile, bands, grid: WorldGrid, record: dict) -> OrthoImage:
     """A single 3/4-band uint8 file exactly on the grid, bands 1, 2, 3, no stretch: read as it is."""
-    with _open(t0.path) as ds:
+    with _open(t0.path, t0.allow_remote) as ds:
         try:
             rgb = np.ascontiguousarray(np.moveaxis(ds.read([1, 2, 3]), 0, -1))
             if _all_valid(ds, bands):
@@ -617,18 +623,20 @@ def _read_on_grid(t0: _Tile, bands, grid: WorldGrid, record: dict) -> OrthoImage
         tile_coverage=[coverage],
         on_grid=True,
     )
-    return OrthoImage(rgb, valid, coverage, str(t0.path) if coverage == 1.0 else None, record)
+    return OrthoImage(rgb, valid, coverage, str(t0.path) if coverage == 1.0 and t0.copyable else None, record)
 
 
-def read_ortho(src: OrthoSource, grid: WorldGrid) -> OrthoImage:
+def read_ortho(src: OrthoSource, grid: WorldGrid, allow_remote: bool = False) -> OrthoImage:
     """Read the orthophoto (one file or a mosaic) onto ``grid`` as 8-bit RGB (see the module docstring).
 
-    ``on_grid_file`` is the path of a single 3/4-band uint8 file that is already exactly on the
-    grid, read with bands 1, 2, 3 and no stretch, and valid everywhere: its bytes are the texture
-    and may be copied as is. Raises :class:`TerrainError` naming the file and the problem."""
+    ``on_grid_file`` is the path of a single 3/4-band uint8 local GeoTIFF that is already exactly on
+    the grid, read with bands 1, 2, 3 and no stretch, and valid everywhere: its bytes are the texture
+    and may be copied as is (a VRT or a remote file is read and rewritten instead). Files must be
+    local unless ``allow_remote`` (terrain.allow_remote; :mod:`rfodg_jax.terrain.rasters`). Raises
+    :class:`TerrainError` naming the file and the problem."""
     if not src.paths:
         raise TerrainError("orthophoto: terrain.ortho is an empty list of files; give at least one (or null)")
-    tiles = [_inspect(p, grid) for p in src.paths]
+    tiles = [_inspect(p, grid, allow_remote) for p in src.paths]
     bands = _resolve_bands(src.bands, tiles)
     method = _resolve_method(src.stretch.method, tiles, bands)
     dtypes = [t.dtypes[bands[0] - 1] if len({t.dtypes[b - 1] for b in bands}) == 1 else "mixed" for t in tiles]

@@ -129,15 +129,19 @@ class Region:
 # Opening and checking rasters
 
 
-def read_dem_source(path, what: str = "DEM"):
-    """Read a single-band elevation GeoTIFF: (heights float32 with NaN holes, crs, transform)."""
-    with open_raster(path, what) as ds:
+def read_dem_source(path, what: str = "DEM", allow_remote: bool = False):
+    """Read a single-band elevation GeoTIFF: (heights float32 with NaN holes, crs, transform).
+    ``allow_remote``: also URLs, GDAL virtual file systems and VRTs over them (terrain.allow_remote)."""
+    with open_raster(path, what, allow_remote) as ds:
         if ds.count != 1:
             raise TerrainError(
                 f"{what} file {path} has {ds.count} bands; an elevation model must have exactly one "
                 "(extract the elevation band, e.g. gdal_translate -b 1)"
             )
-        band = ds.read(1, masked=True)
+        try:
+            band = ds.read(1, masked=True)
+        except rasterio.errors.RasterioError as e:  # a truncated file, a VRT source that cannot be read, ...
+            raise TerrainError(f"{what} file {path} could not be read: {e}") from None
         z = np.ma.filled(band.astype(np.float32), np.nan)
         z[~np.isfinite(z)] = np.nan
         if np.isnan(z).all():
@@ -329,21 +333,24 @@ def load_region(
     relief_resolution_m=None,
     dsm_path=None,
     oversample: int = 4,
+    allow_remote: bool = False,
 ) -> Region:
     """Load a DEM (and optionally a DSM and an orthophoto) into the world frame.
 
     ``ortho`` is a path, a list of paths or an :class:`rfodg_jax.terrain.imagery.OrthoSource`
     (bands, stretch); None derives a shaded relief. The DEM decides the world frame and grid; a DSM
-    is resampled onto the same grid (copied where it already is that grid)."""
+    is resampled onto the same grid (copied where it already is that grid). Every file must be local
+    (no URL, GDAL virtual file system or VRT that reads one) unless ``allow_remote``
+    (``terrain.allow_remote``; :mod:`rfodg_jax.terrain.rasters`)."""
     from rfodg_jax.terrain.relief import shaded_relief
 
-    z_src, crs, transform = read_dem_source(dem_path)
+    z_src, crs, transform = read_dem_source(dem_path, allow_remote=allow_remote)
     z_src, n_filled = fill_holes(z_src)
     grid = world_grid_for(crs, transform, z_src.shape[1], z_src.shape[0], resolution_m, oversample)
     dem = resample_dem(z_src, crs, transform, grid)
     dsm, dsm_filled = None, 0
     if dsm_path is not None:
-        dsm, dsm_filled = read_dsm(dsm_path, grid)
+        dsm, dsm_filled = read_dsm(dsm_path, grid, allow_remote)
     surface = dem if dsm is None else dsm
     common = dict(
         source_dem=str(dem_path),
@@ -363,7 +370,7 @@ def load_region(
             paths = [ortho] if isinstance(ortho, (str, os.PathLike)) else list(ortho)
             src = imagery.OrthoSource(paths=tuple(str(p) for p in paths))
         ogrid = grid.refined(ortho_factor(grid.res_m, ortho_resolution_m))
-        img = imagery.read_ortho(src, ogrid)
+        img = imagery.read_ortho(src, ogrid, allow_remote)
         rgb = img.rgb
         if img.coverage < 1.0:
             # Pixels the photo does not cover get the relief texture rather than black.
@@ -387,9 +394,9 @@ def load_region(
     return Region(grid, dem, ogrid, rgb, source_ortho=None, **common)
 
 
-def read_dsm(path, grid: WorldGrid):
+def read_dsm(path, grid: WorldGrid, allow_remote: bool = False):
     """A surface model on the DEM's world grid: (heights north-up float32, source holes filled)."""
-    z, crs, transform = read_dem_source(path, what="DSM")
+    z, crs, transform = read_dem_source(path, what="DSM", allow_remote=allow_remote)
     z, n = fill_holes(z)
     try:
         out = resample_dem(z, crs, transform, grid)

@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import jax
 import numpy as np
 from pyproj import Transformer
 
 from rfodg_jax.core import prng
-from rfodg_jax.core.config import positive_int, read_number, read_range
+from rfodg_jax.core.config import boolean, choice, finite_vector, positive_int, read_number, read_range, text
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import height_at
 from rfodg_jax.flights.missions import path as mpath
@@ -83,15 +84,19 @@ class MissionConfig:
             raise ConfigError(f"mission.speed_scale must be > 0, got {list(scale)}")
         to = c.get("relocate_to_m")
         if to is not None:
-            to = tuple(float(v) for v in to)
-            if len(to) != 2:
-                raise ConfigError("mission.relocate_to_m must be [x, y] in the world frame, m")
+            to = finite_vector(to, "mission.relocate_to_m", 2, what="x y in the world frame, m")
         spd = c.get("speed_mps")
         f = c.file
-        files = tuple(str(x) for x in f) if not isinstance(f, str) else str(f)
+        path = lambda x: text(os.fspath(x) if isinstance(x, os.PathLike) else x, "mission.file")
+        if isinstance(f, (str, os.PathLike)):
+            files = path(f)
+        elif hasattr(f, "__iter__") and not isinstance(f, bytes):
+            files = tuple(path(x) for x in f)
+        else:
+            raise ConfigError(f"mission.file must be a path or a list of paths, got {f!r}")
         return cls(
             file=files,
-            relocate=bool(c.get("relocate", False)),
+            relocate=boolean(c.get("relocate", False), "mission.relocate"),
             relocate_to_m=to,
             offset_m=pos("offset_m", True),
             rotate_deg=rng("rotate_deg"),
@@ -120,9 +125,7 @@ CONFLICT_MODES = ("refuse", "redraw", "fly")
 
 
 def _conflict_mode(v) -> str:
-    if v not in CONFLICT_MODES:
-        raise ConfigError(f"mission.on_terrain_conflict must be one of {', '.join(CONFLICT_MODES)}, got {v!r}")
-    return str(v)
+    return choice(v, "mission.on_terrain_conflict", CONFLICT_MODES)
 
 
 def _h(hf, x, y):
