@@ -310,3 +310,30 @@ def test_fingerprint_is_content_not_speed(tmp_path, default_region):
         "physics.engine=rigid_body",
     ]
     assert len({base, *(fp(c) for c in content)}) == len(content) + 1
+
+
+def test_a_vrt_dem_is_identified_by_the_tiles_it_reads(tmp_path):
+    """A VRT mosaic's identity includes its sources: an edited tile behind an unchanged VRT is a
+    new dataset."""
+    from conftest import hills, write_tif
+    from omegaconf import OmegaConf
+
+    from rfodg_jax.job.manifest import input_digests, job_fingerprint
+    from rfodg_jax.job.settings import Settings
+
+    tile = write_tif(tmp_path / "tile.tif", hills(20, 20))
+    vrt = tmp_path / "mosaic.vrt"
+    vrt.write_text(
+        '<VRTDataset rasterXSize="20" rasterYSize="20"><VRTRasterBand dataType="Float32" band="1">'
+        '<SimpleSource><SourceFilename relativeToVRT="1">tile.tif</SourceFilename></SimpleSource>'
+        "</VRTRasterBand></VRTDataset>"
+    )
+    c = cfg(f"terrain.dem={vrt}", f"output.dir={tmp_path / 'out'}")
+    s = Settings.from_cfg(c)
+    d = OmegaConf.to_container(c, resolve=True)
+    digests = input_digests(s)["dem"]
+    assert [Path(x["path"]).name for x in digests] == ["mosaic.vrt", "tile.tif"]
+    assert digests[1]["sha256"] == hashlib.sha256(tile.read_bytes()).hexdigest()
+    before = job_fingerprint(s, d, input_digests(s))
+    write_tif(tile, hills(20, 20, seed=1))
+    assert job_fingerprint(s, d, input_digests(s)) != before

@@ -12,6 +12,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from rfodg_jax.core.errors import TerrainError
 from rfodg_jax.dataset import manifest as mf
 from rfodg_jax.dataset.shards import sha256_of
 from rfodg_jax.job.plan import JobPlan
@@ -50,22 +51,25 @@ def input_digests(s: Settings) -> dict:
     return out
 
 
-def _file_digests(path: str) -> list[dict]:
-    """The digest of a local file and, for a GDAL VRT, of each file it reads; a path that is not a
-    local file (a GDAL virtual path, or missing: the loader reports it) is recorded by name."""
-    p = Path(path).expanduser()
-    if not p.is_file():
-        return [{"path": str(path), "sha256": None}]
-    out = [{"path": str(p), "sha256": sha256_of(p), "bytes": p.stat().st_size}]
-    if p.suffix.lower() == ".vrt":
-        import rasterio
+def _file_digests(path: str, seen: set | None = None) -> list[dict]:
+    """The digest of a local file and, for a GDAL VRT, of each file it reads (nested VRTs too; the
+    XML is parsed, so nothing is opened over a network); a path that is not a local file (a GDAL
+    virtual path, or missing: the loader reports it) is recorded by name."""
+    from rfodg_jax.terrain import rasters
 
+    seen = set() if seen is None else seen
+    p = Path(path).expanduser()
+    if not p.is_file() or p.resolve() in seen:
+        return [{"path": str(path), "sha256": None}] if not p.is_file() else []
+    seen.add(p.resolve())
+    out = [{"path": str(p), "sha256": sha256_of(p), "bytes": p.stat().st_size}]
+    if rasters.is_vrt(p):
         try:
-            with rasterio.open(p) as ds:
-                files = [f for f in ds.files if Path(f).resolve() != p.resolve()]
-        except rasterio.errors.RasterioError:
-            files = []  # the loader reports an unreadable VRT by name
-        out += [{"path": f, "sha256": sha256_of(f) if Path(f).is_file() else None} for f in files]
+            sources = rasters.vrt_sources(p)
+        except TerrainError:
+            sources = []  # the loader reports an unreadable VRT by name
+        for src in sources:
+            out += _file_digests(src, seen)
     return out
 
 
