@@ -270,7 +270,7 @@ def test_size_estimate_matches_a_real_dataset_and_refuses_a_full_disk(rendered, 
     real = sh.disk_usage
     monkeypatch.setattr(budget.shutil, "disk_usage", lambda p: real(p)._replace(free=est.needed_bytes // 2))
     out = tmp_path / "new"
-    with pytest.raises(OutputError, match=r"needs about .* GB and the disk has .* GB free \(.* rows, .* frames"):
+    with pytest.raises(OutputError, match=r"needs about .* [GT]B and the disk has .* [GT]B free \(.* rows, .* frames"):
         generate(cfg(*FRAMES, f"output.dir={out}"))
     assert not out.exists()  # refused before anything was written
 

@@ -55,7 +55,8 @@ class SizeEstimate:
 
 
 def gb(n: float) -> str:
-    return f"{n / 1e9:.3g} GB"
+    """Bytes in GB (TB from 1 TB on), three significant digits."""
+    return f"{n / 1e12:.3g} TB" if n >= 1e12 else f"{n / 1e9:.3g} GB"
 
 
 def estimate(s, job, done_rows: int = 0) -> SizeEstimate:
