@@ -93,8 +93,13 @@ def test_unsaturated_is_the_exact_inverse():
     # and the float32 product the controller used before, to float32 rounding ...
     u32 = cmd.astype(np.float32) @ np.asarray(CP.alloc_inv).T
     np.testing.assert_allclose(u, u32, rtol=2e-7, atol=2e-6)
-    # ... in fact bit for bit the old mixer's result (so unsaturated flights do not change)
-    old = jax.jit(jax.vmap(lambda f, m: jnp.clip(CP.alloc_inv @ jnp.concatenate([f[None], m]), 0.0, CP.max_thrust_n)))
+    # ... in fact bit for bit the plain mixer's result, alloc_inv · [f, M] (summed in math3d.matmul's fixed
+    # order), so unsaturated flights do not change
+    from rfodg_jax.core.math3d import matmul
+
+    old = jax.jit(
+        jax.vmap(lambda f, m: jnp.clip(matmul(CP.alloc_inv, jnp.concatenate([f[None], m])), 0.0, CP.max_thrust_n))
+    )
     c32 = jnp.asarray(cmd, jnp.float32)
     np.testing.assert_array_equal(u, np.asarray(old(c32[:, 0], c32[:, 1:]), np.float64))
 

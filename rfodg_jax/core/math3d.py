@@ -15,6 +15,86 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+# Per-flight sums and products, batch-size independent. Under vmap, XLA CPU picks a dot's or a
+# reduction's summation order from the shapes it sees, the batch included: a dot with an operand
+# that vmap leaves unbatched (a constant, a parameter) becomes one GEMM with the flights folded into
+# its rows, and Eigen treats the remainder rows of a block differently; a batch of one drops the
+# batch dimension and takes another kernel; a reduce vectorises by the array's size. A flight's
+# value then changes in its last bits with physics.batch_size, and the closed loop (controller,
+# EKF) amplifies that. A chain of elementwise adds in index order is evaluated the same way for
+# every element whatever the batch, so every per-flight sum and product of the step uses these.
+
+
+def fsum(x, axis=-1):
+    """Sum over one (small, static) axis in index order, x[0] + x[1] + …, by elementwise adds."""
+    x = jnp.moveaxis(jnp.asarray(x), axis, 0)
+    acc = x[0]
+    for i in range(1, x.shape[0]):
+        acc = acc + x[i]
+    return acc
+
+
+def fdot(u, v):
+    """u · v over the last axis, in index order (see fsum)."""
+    return fsum(jnp.asarray(u) * jnp.asarray(v), -1)
+
+
+def fnorm(v, axis=-1, keepdims=False):
+    """Euclidean norm over one axis, the squares summed in index order (see fsum)."""
+    v = jnp.asarray(v)
+    n = jnp.sqrt(fsum(v * v, axis))
+    return jnp.expand_dims(n, axis) if keepdims else n
+
+
+def matmul(a, b):
+    """a @ b for matrices (..., n, k) and vectors (k,), leading dimensions broadcast, with each
+    output element summed over k in index order by elementwise ops (see fsum): the same bits for a
+    flight whatever the batch size, where ``a @ b`` differs once either operand is unbatched."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    if a.ndim == 1 and b.ndim == 1:
+        terms = [a[k] * b[k] for k in range(a.shape[0])]
+    elif b.ndim == 1:
+        terms = [a[..., :, k] * b[k] for k in range(a.shape[-1])]
+    elif a.ndim == 1:
+        terms = [a[k] * b[..., k, :] for k in range(a.shape[0])]
+    else:
+        terms = [a[..., :, k, None] * b[..., None, k, :] for k in range(a.shape[-1])]
+    acc = terms[0]
+    for t in terms[1:]:
+        acc = acc + t
+    return acc
+
+
+def solve_spd(S, B):
+    """S⁻¹ B for a small symmetric positive-definite S (n, n) (static n) and B (n, ...): Cholesky,
+    forward and back substitution unrolled into elementwise ops (batch-size independent, unlike
+    jnp.linalg.solve's LU kernels)."""
+    n = S.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = S[j, j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        L[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            t = S[i, j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t / L[j][j]
+    y = []
+    for i in range(n):
+        t = B[i]
+        for k in range(i):
+            t = t - L[i][k] * y[k]
+        y.append(t / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        t = y[i]
+        for k in range(i + 1, n):
+            t = t - L[k][i] * x[k]
+        x[i] = t / L[i][i]
+    return jnp.stack(x)
+
 
 def quat_to_rot(q_wxyz):
     """Rotation matrix (body→world) of a unit quaternion (w, x, y, z)."""
@@ -41,7 +121,7 @@ def rot_to_quat(R):
     )
     i = jnp.argmax(jnp.array([tr, R[0, 0], R[1, 1], R[2, 2]]))
     q = cands[i]
-    q = q / jnp.linalg.norm(q)
+    q = q / fnorm(q)
     return q * jnp.where(q[0] < 0, -1.0, 1.0)
 
 
@@ -62,12 +142,12 @@ def quat_mul(a, b):
 def quat_integrate(q, omega_b_radps, dt_s):
     """q ⊗ (rotation by |ω|·dt about ω), normalised: MuJoCo's free-joint quaternion update for a
     body-frame angular velocity ω (rad/s) over dt (s)."""
-    norm = jnp.linalg.norm(omega_b_radps)
+    norm = fnorm(omega_b_radps)
     axis = omega_b_radps / (norm + 1e-15)  # MuJoCo's mjMINVAL guard
     half = 0.5 * dt_s * norm
     dq = jnp.concatenate([jnp.cos(half)[None], jnp.sin(half) * axis])
     out = quat_mul(q, dq)
-    return out / jnp.linalg.norm(out)
+    return out / fnorm(out)
 
 
 def euler_zyx(R):
@@ -151,18 +231,18 @@ def skew(v):
 
 def so3_exp(phi):
     """Rotation matrix of the rotation vector φ (rad; Rodrigues), exact and smooth at φ = 0."""
-    th2 = jnp.dot(phi, phi)
+    th2 = fdot(phi, phi)
     th = jnp.sqrt(th2 + 1e-30)
     small = th2 < 1e-8
     a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
     b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-30))
     K = skew(phi)
-    return jnp.eye(3) + a * K + b * (K @ K)
+    return jnp.eye(3) + a * K + b * matmul(K, K)
 
 
 def quat_from_rotvec(phi):
     """Unit quaternion (w, x, y, z) of the rotation vector φ (rad)."""
-    th2 = jnp.dot(phi, phi)
+    th2 = fdot(phi, phi)
     th = jnp.sqrt(th2 + 1e-30)
     s = jnp.where(th2 < 1e-8, 0.5 - th2 / 48.0, jnp.sin(0.5 * th) / th)
     return jnp.concatenate([jnp.cos(0.5 * th)[None], s * phi])

@@ -27,8 +27,12 @@ def device_count(mesh: Mesh | None) -> int:
 
 
 def round_batch(batch: int, mesh: Mesh | None, multiple_of: int = 1) -> int:
-    """The smallest batch ≥ ``batch`` that is a multiple of both the device count and ``multiple_of``."""
+    """The smallest batch ≥ ``batch`` that is a multiple of both the device count and ``multiple_of``,
+    and at least 2 flights a device: XLA compiles a batch of 1 without its batch dimension, into a
+    program whose rounding differs from every larger batch's (issue 20: results must not depend on
+    the batch size), so a lone flight is simulated beside a copy of itself."""
     m = int(np.lcm(device_count(mesh), multiple_of))
+    batch = max(batch, 2 * device_count(mesh))
     return -(-batch // m) * m
 
 

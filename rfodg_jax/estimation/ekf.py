@@ -52,7 +52,17 @@ from rfodg_jax.core.config import boolean, read_number
 from rfodg_jax.core.constants import GRAVITY_W_MPS2
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import Heightfield, height_at
-from rfodg_jax.core.math3d import quat_from_rotvec, quat_integrate, quat_mul, quat_to_rot, skew, so3_exp
+from rfodg_jax.core.math3d import (
+    fnorm,
+    matmul,
+    quat_from_rotvec,
+    quat_integrate,
+    quat_mul,
+    quat_to_rot,
+    skew,
+    so3_exp,
+    solve_spd,
+)
 from rfodg_jax.core.pytree import pytree_dataclass
 
 N = 19  # error-state dimension
@@ -231,7 +241,7 @@ def init(cfg: EstimatorConfig, key, p_w, v_w, q_wxyz, omega_b) -> EkfState:
     return EkfState(
         p_w=(p_w + z[0:3]).astype(jnp.float32),
         v_w=(v_w + z[3:6]).astype(jnp.float32),
-        q_wxyz=(q / jnp.linalg.norm(q)).astype(jnp.float32),
+        q_wxyz=(q / fnorm(q)).astype(jnp.float32),
         accel_bias=zeros(3),
         gyro_bias=zeros(3),
         baro_offset_m=zeros(1),
@@ -256,10 +266,10 @@ def predict(cfg: EstimatorConfig, st: EkfState, imu_meas, k) -> EkfState:
     meas = jnp.where(jnp.all(jnp.isfinite(meas)), meas, jnp.array([0, 0, 9.81, 0, 0, 0], jnp.float32))
     dt = 1.0 / cfg.imu_rate_hz
     Rm = jnp.asarray(cfg.imu_rotation, jnp.float32)
-    a = Rm @ meas[0:3] - st.accel_bias
-    w = Rm @ meas[3:6] - st.gyro_bias
+    a = matmul(Rm, meas[0:3]) - st.accel_bias
+    w = matmul(Rm, meas[3:6]) - st.gyro_bias
     R = quat_to_rot(st.q_wxyz)
-    acc_w = R @ a + jnp.asarray(GRAVITY_W_MPS2, jnp.float32)
+    acc_w = matmul(R, a) + jnp.asarray(GRAVITY_W_MPS2, jnp.float32)
     phi1 = math.exp(-dt / cfg.gps_tau_s)
     new = dataclasses.replace(
         st,
@@ -289,7 +299,7 @@ def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
     I3 = jnp.eye(3, dtype=jnp.float32)
     F = jnp.eye(N, dtype=jnp.float32)
     F = F.at[P_, V_].set(I3 * dt)
-    F = F.at[V_, TH].set(-R @ skew(a) * dt)
+    F = F.at[V_, TH].set(-matmul(R, skew(a)) * dt)
     F = F.at[V_, BA].set(-R * dt)
     F = F.at[TH, TH].set(so3_exp(-w * dt))
     F = F.at[TH, BG].set(-I3 * dt)
@@ -306,7 +316,7 @@ def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
             (gm * gm * (1.0 - phi * phi)).astype(jnp.float32),
         ]
     )
-    P = F @ P @ F.T + jnp.diag(q)
+    P = matmul(matmul(F, P), F.T) + jnp.diag(q)
     return 0.5 * (P + P.T)
 
 
@@ -316,7 +326,7 @@ def _inject(st: EkfState, dx) -> EkfState:
         st,
         p_w=st.p_w + dx[P_],
         v_w=st.v_w + dx[V_],
-        q_wxyz=q / jnp.linalg.norm(q),
+        q_wxyz=q / fnorm(q),
         accel_bias=st.accel_bias + dx[BA],
         gyro_bias=st.gyro_bias + dx[BG],
         baro_offset_m=st.baro_offset_m + dx[BB],
@@ -326,7 +336,7 @@ def _inject(st: EkfState, dx) -> EkfState:
 
 def _perturbed(st: EkfState, dx):
     """The nominal state with the error dx injected, as plain arrays (for the measurement models)."""
-    R = quat_to_rot(st.q_wxyz) @ so3_exp(dx[TH])
+    R = matmul(quat_to_rot(st.q_wxyz), so3_exp(dx[TH]))
     return st.p_w + dx[P_], st.v_w + dx[V_], R, st.baro_offset_m + dx[BB], st.gps_error_m + dx[EG]
 
 
@@ -337,13 +347,13 @@ def update(st: EkfState, z, h_fn, r_var, gate_sigma, valid) -> tuple[EkfState, j
     h0 = h_fn(dx0)
     H = jax.jacfwd(h_fn)(dx0)  # (m, 19)
     nu = jnp.where(valid, z - h0, 0.0)
-    PHt = st.P @ H.T
-    S = H @ PHt + jnp.diag(r_var)
+    PHt = matmul(st.P, H.T)
+    S = matmul(H, PHt) + jnp.diag(r_var)
     ok = valid & jnp.all(nu * nu <= gate_sigma**2 * jnp.diag(S)) & jnp.all(jnp.isfinite(z))
-    K = jnp.linalg.solve(S, PHt.T).T  # P Hᵀ S⁻¹ (S symmetric)
-    IKH = jnp.eye(N, dtype=jnp.float32) - K @ H
-    P = IKH @ st.P @ IKH.T + K @ jnp.diag(r_var) @ K.T
-    new = _inject(dataclasses.replace(st, P=0.5 * (P + P.T)), K @ jnp.where(ok, nu, 0.0))
+    K = solve_spd(S, PHt.T).T  # P Hᵀ S⁻¹ (S symmetric positive definite)
+    IKH = jnp.eye(N, dtype=jnp.float32) - matmul(K, H)
+    P = matmul(matmul(IKH, st.P), IKH.T) + matmul(K * r_var, K.T)
+    new = _inject(dataclasses.replace(st, P=0.5 * (P + P.T)), matmul(K, jnp.where(ok, nu, 0.0)))
     out = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, st)
     return out, ok
 
@@ -355,7 +365,7 @@ def fuse_gps(cfg: EstimatorConfig, st: EkfState, z_w, stamp_s, valid):
 
     def h(dx):
         p, v, R, _, e = _perturbed(st, dx)
-        return p + R @ lever + e - v * lag
+        return p + matmul(R, lever) + e - v * lag
 
     _, white = _sigmas(cfg)
     return update(st, jnp.where(valid, z_w, 0.0), h, white * white, cfg.gps_gate_sigma, valid)
@@ -375,12 +385,12 @@ def fuse_baro(cfg: EstimatorConfig, st: EkfState, alt_m, valid):
 def fuse_lidar(cfg: EstimatorConfig, st: EkfState, hf: Heightfield, range_m, valid):
     """Downward LiDAR range range_m (m) against the DEM."""
     lever = jnp.asarray(cfg.lidar_lever_m, jnp.float32)
-    beam_b = jnp.asarray(cfg.lidar_rotation, jnp.float32) @ jnp.array([0.0, 0.0, -1.0], jnp.float32)
+    beam_b = matmul(jnp.asarray(cfg.lidar_rotation, jnp.float32), jnp.array([0.0, 0.0, -1.0], jnp.float32))
 
     def h(dx):
         p, _, R, _, _ = _perturbed(st, dx)
-        s = p + R @ lever
-        b = R @ beam_b
+        s = p + matmul(R, lever)
+        b = matmul(R, beam_b)
         return ((s[2] - height_at(hf, s[0], s[1])) / jnp.maximum(-b[2], 0.2))[None]
 
     valid = valid & (range_m >= cfg.lidar_min_m) & (range_m <= cfg.lidar_max_m)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from rfodg_jax.core.math3d import quat_to_rot
+from rfodg_jax.core.math3d import fnorm, fsum, matmul, quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
 
 
@@ -45,17 +45,17 @@ def rotor_speed_radps(ap: AeroParams, thrust_n):
 
 def wrench_b(ap: AeroParams, v_rel_b, omega_b, rotor_speed):
     """(force (3,) N, torque (3,) N·m) in base_link about the centre of mass."""
-    speed = jnp.linalg.norm(v_rel_b)
+    speed = fnorm(v_rel_b)
     f_body = -(ap.body_drag_linear_n_per_mps + ap.body_drag_quadratic_n_per_mps2 * speed) * v_rel_b
     u = v_rel_b[None, :] + jnp.cross(omega_b[None, :], ap.rotor_pos_b_m)  # (4, 3) air velocity at each hub
     u_plane = u.at[:, 2].set(0.0)  # rotor axes are body z
     f_rot = -ap.rotor_drag_coeff_n_per_mps_per_radps * rotor_speed[:, None] * u_plane
-    return f_body + f_rot.sum(0), jnp.cross(ap.rotor_pos_b_m, f_rot).sum(0)
+    return f_body + fsum(f_rot, 0), fsum(jnp.cross(ap.rotor_pos_b_m, f_rot), 0)
 
 
 def wrench_w(ap: AeroParams, quat_wxyz, vel_w, omega_b, rotor_thrust_n, wind_w):
     """(force (3,), torque (3,)) in the world frame at the centre of mass, MuJoCo's ``xfrc_applied``
     layout, for the state (attitude, world velocity, body rates), rotor thrusts and wind (world)."""
     R = quat_to_rot(quat_wxyz)
-    f_b, t_b = wrench_b(ap, R.T @ (vel_w - wind_w), omega_b, rotor_speed_radps(ap, rotor_thrust_n))
-    return R @ f_b, R @ t_b
+    f_b, t_b = wrench_b(ap, matmul(R.T, vel_w - wind_w), omega_b, rotor_speed_radps(ap, rotor_thrust_n))
+    return matmul(R, f_b), matmul(R, t_b)

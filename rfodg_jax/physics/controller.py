@@ -19,7 +19,7 @@ import numpy as np
 from rfodg_jax.core.config import boolean, positive_float
 from rfodg_jax.core.constants import GRAVITY_MPS2
 from rfodg_jax.core.errors import ConfigError
-from rfodg_jax.core.math3d import quat_to_rot, vee
+from rfodg_jax.core.math3d import fdot, fnorm, matmul, quat_to_rot, vee
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.flights.parametric import Reference
 from rfodg_jax.physics import aerodynamics
@@ -84,15 +84,15 @@ def make_params(vehicle: QuadrotorParams, cfg: ControllerConfig) -> ControllerPa
 
 def desired_attitude(cp: ControllerParams, ref: Reference, force_w):
     """Desired body→world rotation and body angular velocity for a desired force (world, N)."""
-    fnorm = jnp.maximum(jnp.linalg.norm(force_w), 1e-6)
-    b3 = force_w / fnorm
+    f_norm = jnp.maximum(fnorm(force_w), 1e-6)
+    b3 = force_w / f_norm
     xc = jnp.array([jnp.cos(ref.yaw_rad), jnp.sin(ref.yaw_rad), 0.0])
     b2 = jnp.cross(b3, xc)
-    b2 = b2 / jnp.maximum(jnp.linalg.norm(b2), 1e-6)
+    b2 = b2 / jnp.maximum(fnorm(b2), 1e-6)
     b1 = jnp.cross(b2, b3)
     Rd = jnp.stack([b1, b2, b3], axis=1)
-    h = (cp.mass_kg / fnorm) * (ref.j_mps3 - jnp.dot(b3, ref.j_mps3) * b3)
-    Wd = jnp.array([-jnp.dot(h, b2), jnp.dot(h, b1), ref.yaw_rate_radps * b3[2]])
+    h = (cp.mass_kg / f_norm) * (ref.j_mps3 - fdot(b3, ref.j_mps3) * b3)
+    Wd = jnp.array([-fdot(h, b2), fdot(h, b1), ref.yaw_rate_radps * b3[2]])
     return Rd, Wd
 
 
@@ -105,7 +105,7 @@ def feedforward_force(cp: ControllerParams, ref: Reference, quat_wxyz=None):
     f = cp.mass_kg * (ref.a_mps2 + jnp.array([0.0, 0.0, GRAVITY_MPS2]))
     if cp.aero is None or quat_wxyz is None:
         return f
-    rotor_thrust = jnp.full(4, 0.25, jnp.float32) * jnp.linalg.norm(f)
+    rotor_thrust = jnp.full(4, 0.25, jnp.float32) * fnorm(f)
     drag_w, _ = aerodynamics.wrench_w(cp.aero, quat_wxyz, ref.v_mps, jnp.zeros(3), rotor_thrust, jnp.zeros(3))
     return f - drag_w
 
@@ -138,7 +138,7 @@ def allocate(cp: ControllerParams, thrust_n, moment_b):
     P, umax = cp.alloc_inv, cp.max_thrust_n
     f = jnp.asarray(thrust_n, P.dtype)
     m = jnp.asarray(moment_b, P.dtype)
-    direct = P @ jnp.concatenate([f[None], m])
+    direct = matmul(P, jnp.concatenate([f[None], m]))
     c, w, y = P[:, 0], P[:, 1] * m[0] + P[:, 2] * m[1], P[:, 3] * m[2]
     inf = jnp.asarray(jnp.inf, P.dtype)
     safe_div = lambda num, den: jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), inf)
@@ -176,9 +176,9 @@ def control(cp: ControllerParams, ref: Reference, pos_w, quat_wxyz, vel_w, omega
     ff = feedforward_force(cp, ref, quat_wxyz)
     force = -cp.kx * (pos_w - ref.p_m) - cp.kv * (vel_w - ref.v_mps) + ff
     Rd, Wd = desired_attitude(cp, ref, force)
-    thrust = jnp.maximum(jnp.dot(force, R[:, 2]), 0.0)
-    eR = 0.5 * vee(Rd.T @ R - R.T @ Rd)
-    eW = omega_b - R.T @ Rd @ Wd
+    thrust = jnp.maximum(fdot(force, R[:, 2]), 0.0)
+    eR = 0.5 * vee(matmul(Rd.T, R) - matmul(R.T, Rd))
+    eW = omega_b - matmul(matmul(R.T, Rd), Wd)
     J = cp.inertia_kgm2
     moment = -cp.kR * eR - cp.kW * eW + jnp.cross(omega_b, J * omega_b)
     return allocate(cp, thrust, moment)

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import mujoco
 
 from rfodg_jax.core.heightfield import Heightfield, height_at, with_surface
+from rfodg_jax.core.math3d import fdot, fnorm
 
 TERRAIN_GEOM = "terrain"  # geom names of rfodg_jax.physics.vehicle.mjcf
 SPHERE_GEOM = "collision"
@@ -81,21 +82,21 @@ def contact_touch(data, tolerance_m=0.0, geoms=None):
 
 
 def _norm(v):
-    return jnp.sqrt(jnp.sum(v * v, axis=-1))
+    return fnorm(v)
 
 
 def _origin_to_segment(a, b):
     ab = b - a
-    t = jnp.clip(-jnp.sum(a * ab, -1) / jnp.sum(ab * ab, -1), 0.0, 1.0)
+    t = jnp.clip(-fdot(a, ab) / fdot(ab, ab), 0.0, 1.0)
     return _norm(a + t[..., None] * ab)
 
 
 def _origin_to_triangle(a, b, c):
     """Distance from the origin to triangles (a, b, c) (..., 3), non-degenerate."""
     n = jnp.cross(b - a, c - a)
-    side = lambda p, q: jnp.sum(jnp.cross(q - p, -p) * n, -1)  # ≥ 0: origin's projection left of p→q
+    side = lambda p, q: fdot(jnp.cross(q - p, -p), n)  # ≥ 0: origin's projection left of p→q
     inside = (side(a, b) >= 0) & (side(b, c) >= 0) & (side(c, a) >= 0)
-    plane = jnp.abs(jnp.sum(a * n, -1)) / _norm(n)
+    plane = jnp.abs(fdot(a, n)) / _norm(n)
     edges = jnp.minimum(jnp.minimum(_origin_to_segment(a, b), _origin_to_segment(b, c)), _origin_to_segment(c, a))
     return jnp.where(inside, plane, edges)
 

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 
 from rfodg_jax.core.config import boolean, choice, read_number, read_range
 from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.math3d import fnorm, fsum
 from rfodg_jax.core.pytree import pytree_dataclass
 
 FT = 0.3048
@@ -317,7 +318,7 @@ def gust_w(g, t_s):
     s = (t_s - g.gust_t0_s) / g.gust_len_s
     on = (s >= 0.0) & (s <= 1.0)
     mag = jnp.where(on, 0.5 * g.gust_amp_mps * (1.0 - jnp.cos(2 * jnp.pi * s)), 0.0)
-    return (mag[:, None] * g.gust_dir).sum(0)
+    return fsum(mag[:, None] * g.gust_dir, 0)
 
 
 def advance_gusts(cfg: WindConfig, p: WindParams, g: GustWindow, t_s) -> GustWindow:
@@ -349,7 +350,7 @@ def step(cfg: WindConfig, st: WindState, step_index, dt_s, t_s, p_w, v_w, ground
     if cfg.turbulence != "none":
         sigma, L = dryden_scales(cfg, agl)
         sigma = sigma * st.params.turbulence_scale
-        V = jnp.linalg.norm(v_w - mean)
+        V = fnorm(v_w - mean)
         along, across, up = _axes(st.params)
         uvw = turbulence_out(turb, sigma, L, V)
         wind = wind + uvw[0] * along + uvw[1] * across + uvw[2] * up

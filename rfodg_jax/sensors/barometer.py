@@ -28,6 +28,7 @@ from rfodg_jax.core.constants import (
     ISA_R_GAS_J_PER_MOL_K,
     ISA_T0_K,
 )
+from rfodg_jax.core.math3d import fdot
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.truth import Truth
@@ -113,7 +114,7 @@ def sample(cfg: BaroConfig, st: BaroState, key, truth: Truth):
     if cfg.dynamic_pressure_coefficient != 0.0 and truth.air_w is not None:
         rel = truth.v_w - truth.air_w
         rho = p / (ISA_R_AIR_J_PER_KG_K * (T0_K + cfg.temperature_offset_k - LAPSE_K_PER_M * h))
-        p = p + cfg.dynamic_pressure_coefficient * 0.5 * rho * jnp.dot(rel, rel)
+        p = p + cfg.dynamic_pressure_coefficient * 0.5 * rho * fdot(rel, rel)
     if cfg.noise:
         k1, k2 = jax.random.split(key)
         drift = st.drift_pa + cfg.drift_pa_per_sqrt_s * math.sqrt(1.0 / cfg.rate_hz) * jax.random.normal(k1)

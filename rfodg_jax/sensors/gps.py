@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from rfodg_jax.core.config import boolean, nonneg_float, positive_float, probability
+from rfodg_jax.core.math3d import matmul
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.mount import Mount
@@ -87,7 +88,7 @@ def antenna_w(cfg: GpsConfig, truth: Truth, st: GpsState | None = None):
     lever = jnp.asarray(cfg.mount.translation_m, jnp.float32)
     if st is not None:
         lever = lever + st.lever_offset_m
-    return truth.p_w + truth.R_wb @ lever
+    return truth.p_w + matmul(truth.R_wb, lever)
 
 
 def sample(cfg: GpsConfig, st: GpsState, key, truth: Truth):

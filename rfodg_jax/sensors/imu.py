@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from rfodg_jax.core import prng
 from rfodg_jax.core.config import boolean, nonneg_float, positive_float
+from rfodg_jax.core.math3d import matmul
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors import vibration
 from rfodg_jax.sensors.dropout import DropoutConfig
@@ -115,11 +116,11 @@ def ideal(cfg: ImuConfig, truth: Truth, st: ImuState | None = None):
     """Noise-free (specific force, angular rate) in the IMU frame: the true axes are the nominal
     mount turned by the flight's misalignment, and each axis reads (1 + scale error) × its input."""
     Rm = jnp.asarray(cfg.mount.rotation, jnp.float32)
-    f, w = Rm.T @ specific_force_b(truth, cfg.mount.translation_m), Rm.T @ truth.omega_b
+    f, w = matmul(Rm.T, specific_force_b(truth, cfg.mount.translation_m)), matmul(Rm.T, truth.omega_b)
     if st is None:
         return f, w
     M = st.misalignment.T  # nominal imu_link → true IMU axes
-    return st.accel_scale * (M @ f), st.gyro_scale * (M @ w)
+    return st.accel_scale * matmul(M, f), st.gyro_scale * matmul(M, w)
 
 
 def sample(cfg: ImuConfig, st: ImuState, key, truth: Truth):
@@ -129,8 +130,8 @@ def sample(cfg: ImuConfig, st: ImuState, key, truth: Truth):
         key, k_vib = jax.random.split(key)
         rotor = truth.rotor_speed_radps if truth.rotor_speed_radps is not None else jnp.zeros(4, jnp.float32)
         vib, dacc, dgyr = vibration.sample(cfg.vibration, st.vibration, k_vib, rotor, 1.0 / cfg.rate_hz)
-        M = (jnp.asarray(cfg.mount.rotation, jnp.float32) @ st.misalignment).T
-        f, w = f + st.accel_scale * (M @ dacc), w + st.gyro_scale * (M @ dgyr)
+        M = matmul(jnp.asarray(cfg.mount.rotation, jnp.float32), st.misalignment).T
+        f, w = f + st.accel_scale * matmul(M, dacc), w + st.gyro_scale * matmul(M, dgyr)
         st = dataclasses.replace(st, vibration=vib)
     if not cfg.noise:
         return st, jnp.concatenate([f, w])

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from rfodg_jax.core.config import boolean, integer, nonneg_float, positive_float
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import Heightfield, ray_cast
+from rfodg_jax.core.math3d import matmul
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.sensors.dropout import DropoutConfig
 from rfodg_jax.sensors.mount import Mount
@@ -78,8 +79,8 @@ def init(cfg: LidarConfig, key) -> LidarState:
 
 def beam_w(cfg: LidarConfig, truth: Truth):
     """(origin, unit direction) of the beam in the world frame."""
-    origin = truth.p_w + truth.R_wb @ jnp.asarray(cfg.mount.translation_m, jnp.float32)
-    direction = truth.R_wb @ (jnp.asarray(cfg.mount.rotation, jnp.float32) @ jnp.array([0.0, 0.0, -1.0]))
+    origin = truth.p_w + matmul(truth.R_wb, jnp.asarray(cfg.mount.translation_m, jnp.float32))
+    direction = matmul(truth.R_wb, matmul(jnp.asarray(cfg.mount.rotation, jnp.float32), jnp.array([0.0, 0.0, -1.0])))
     return origin, direction
 
 

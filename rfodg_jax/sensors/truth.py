@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from rfodg_jax.core.constants import GRAVITY_W_MPS2
-from rfodg_jax.core.math3d import quat_to_rot
+from rfodg_jax.core.math3d import fdot, fnorm, matmul, quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
 
 
@@ -27,9 +27,9 @@ def interpolate(qpos0, qvel0, qpos1, qvel1, qacc, alpha, air_w=None, rotor_speed
     and 1, error O(dt²ω²) between), and the acceleration is the step's own (Euler holds it
     constant across the step)."""
     q0, q1 = qpos0[3:7], qpos1[3:7]
-    q1 = jnp.where(jnp.dot(q0, q1) < 0, -q1, q1)
+    q1 = jnp.where(fdot(q0, q1) < 0, -q1, q1)
     q = (1 - alpha) * q0 + alpha * q1
-    q = q / jnp.linalg.norm(q)
+    q = q / fnorm(q)
     lerp = lambda a, b: (1 - alpha) * a + alpha * b
     return Truth(
         lerp(qpos0[0:3], qpos1[0:3]),
@@ -52,5 +52,5 @@ def specific_force_b(t: Truth, r_b=(0.0, 0.0, 0.0)):
     """What an ideal accelerometer at body point r_b reads, body frame: Rᵀ(a − g) plus the
     lever-arm terms α × r + ω × (ω × r). Hovering: (0, 0, +9.81)."""
     r = jnp.asarray(r_b, jnp.float32)
-    f = t.R_wb.T @ (t.acc_w - jnp.asarray(GRAVITY_W_MPS2, jnp.float32))
+    f = matmul(t.R_wb.T, t.acc_w - jnp.asarray(GRAVITY_W_MPS2, jnp.float32))
     return f + jnp.cross(t.alpha_b, r) + jnp.cross(t.omega_b, jnp.cross(t.omega_b, r))

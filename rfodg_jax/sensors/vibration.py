@@ -92,6 +92,7 @@ import jax.numpy as jnp
 
 from rfodg_jax.core.config import boolean, finite_vector, read_number
 from rfodg_jax.core.errors import ConfigError
+from rfodg_jax.core.math3d import fnorm, fsum
 from rfodg_jax.core.pytree import pytree_dataclass
 
 N_ROTORS = 4
@@ -243,7 +244,7 @@ def _directions(n, az, axial, eps):
     ax = jnp.stack([eps * n[..., 0], eps * n[..., 1], jnp.ones_like(az)], -1)
     inplane = jnp.stack([jnp.cos(az), jnp.sin(az), eps * n[..., 2]], -1)
     v = jnp.where(axial[None, :, None], ax, inplane)
-    return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+    return v / fnorm(v, axis=-1, keepdims=True)
 
 
 def init(cfg: VibrationConfig, key) -> VibrationState:
@@ -297,8 +298,8 @@ def sample(cfg: VibrationConfig, st: VibrationState, key, rotor_speed_radps, dt_
         amp = scale[:, None] * mag
         ca = amp * _padded(cfg.accel_harmonic_mps2, H) * jnp.cos(arg + st.accel_phase_rad)
         cg = amp * _padded(cfg.gyro_harmonic_radps, H) * jnp.cos(arg + st.gyro_phase_rad)
-        acc = jnp.einsum("rh,rhk->k", ca, st.accel_dir)
-        gyr = jnp.einsum("rh,rhk->k", cg, st.gyro_dir)
+        acc = fsum(fsum(ca[:, :, None] * st.accel_dir, 0), 0)  # Σ_r Σ_h, in a fixed order
+        gyr = fsum(fsum(cg[:, :, None] * st.gyro_dir, 0), 0)
     noise = st.noise
     if cfg.has_noise:
         lam, w0 = cfg.noise_process()
@@ -308,7 +309,7 @@ def sample(cfg: VibrationConfig, st: VibrationState, key, rotor_speed_radps, dt_
         n = jax.random.normal(key, (2, 3, 2))
         x, y = noise[..., 0], noise[..., 1]
         noise = jnp.stack([rho * (c * x - s * y) + q * n[..., 0], rho * (s * x + c * y) + q * n[..., 1]], -1)
-        sbar = jnp.mean(scale)
+        sbar = fsum(scale) / scale.shape[0]
         acc = acc + cfg.accel_noise_mps2 * sbar * noise[0, :, 0]
         gyr = gyr + cfg.gyro_noise_radps * sbar * noise[1, :, 0]
     return dataclasses.replace(st, rotor_phase_rad=phase, noise=noise), acc, gyr

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfodg_jax.core.constants import GRAVITY_W_MPS2
-from rfodg_jax.core.math3d import quat_integrate, quat_to_rot
+from rfodg_jax.core.math3d import matmul, quat_integrate, quat_to_rot
 from rfodg_jax.core.pytree import pytree_dataclass
 from rfodg_jax.physics.vehicle import ROTOR_SPIN, QuadrotorParams
 
@@ -132,14 +132,14 @@ def step(model: RigidBodyModel, d: RigidBodyData) -> RigidBodyData:
     dt = model.timestep_s
     ctrl = jnp.clip(d.ctrl, 0.0, model.ctrl_max_n)  # ctrllimited
     thrust = d.act if model.na else ctrl  # MuJoCo drives the force by act(t) and updates act after
-    wrench_b = model.wrench_per_n @ thrust
+    wrench_b = matmul(model.wrench_per_n, thrust)
     q = d.qpos[3:7]
     w = d.qvel[3:6]
     J = model.inertia_kgm2
     R_wb = quat_to_rot(q)
-    force_w = R_wb @ wrench_b[0:3] + d.xfrc_applied[1, 0:3]
+    force_w = matmul(R_wb, wrench_b[0:3]) + d.xfrc_applied[1, 0:3]
     lin_acc = force_w / model.mass_kg + jnp.asarray(GRAVITY_W_MPS2, jnp.float32)
-    torque_b = wrench_b[3:6] + R_wb.T @ d.xfrc_applied[1, 3:6]
+    torque_b = wrench_b[3:6] + matmul(R_wb.T, d.xfrc_applied[1, 3:6])
     ang_acc = (torque_b - jnp.cross(w, J * w)) / J
     qacc = jnp.concatenate([lin_acc, ang_acc])
     act = d.act + (ctrl - d.act) * model.act_blend if model.na else d.act
