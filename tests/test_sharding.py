@@ -1,5 +1,5 @@
-"""One batch spread over several devices (jax.sharding), on the CPU with forced host devices: the
-sharded job writes the same dataset as one device running the same per-device batch."""
+"""One batch spread over several devices, on the CPU with forced host devices: the job on two
+devices writes the same shards (the same bits) as on one, whatever the batch size."""
 
 import json
 import os
@@ -17,9 +17,8 @@ JOB = [
     "output.flights_per_shard=2",
     "output.progress=false",
     "render.appearance.noise.enabled=true",
-    # the partitioning is under test: no onboard filter (the suite's largest compile), nominal vehicle
-    "estimator.enabled=false",
-    "controller.feedback=truth",
+    # the default closed loop (the controller on the onboard EKF) amplifies any last-bit difference,
+    # so equal shards mean equal bits; the nominal vehicle keeps the compile smaller
     "vehicle.variability.enabled=false",
 ]
 
@@ -42,9 +41,10 @@ def run(tmp_path, name, devices, *args):
 
 @pytest.mark.slow
 def test_two_devices_write_the_same_dataset_as_one(tmp_path):
-    # The same per-device work: 2 flights and 4 frames side by side on each device.
-    one, _ = run(tmp_path, "one", 1, "physics.batch_size=2", "render.batch_frames=4", "render.vmap_frames=4")
-    two, log = run(tmp_path, "two", 2, "physics.batch_size=4", "render.batch_frames=8", "render.vmap_frames=8")
+    # Different work per device: one batch of 5 flights on one device; batches of 2 flights over two
+    # devices (1 + its padding copy each). Rows do not depend on either (docs/reliability.md).
+    one, _ = run(tmp_path, "one", 1, "physics.batch_size=6", "render.batch_frames=4", "render.vmap_frames=4")
+    two, log = run(tmp_path, "two", 2, "physics.batch_size=2", "render.batch_frames=8", "render.vmap_frames=8")
     assert "× 2 devices" in log
     m1, m2 = (json.loads((d / "manifest.json").read_text()) for d in (one, two))
     assert [s["sha256"] for s in m1["shards"]] == [s["sha256"] for s in m2["shards"]]

@@ -40,10 +40,33 @@ def batch_chunks(s: Settings, model, hf, cp, trajs, flight_keys, b0: int, b1: in
     batch_trajs = sharding.shard_flights(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sl]), trajs), mesh)
     batch_keys = sharding.shard_flights(jnp.asarray(flight_keys)[sl], mesh)
     sc = s.step_config()
-    states = rollout.init_flights(model, cp, sc, batch_trajs, batch_keys)
+    if mesh is None:
+        states = rollout.init_flights(model, cp, sc, batch_trajs, batch_keys)
 
-    def dispatch(states, r0):
-        return rollout.simulate_chunk(model, hf, cp, batch_trajs, states, jnp.int32(r0), sc, n_rows=s.chunk_rows)
+        def dispatch(states, r0):
+            return rollout.simulate_chunk(model, hf, cp, batch_trajs, states, jnp.int32(r0), sc, n_rows=s.chunk_rows)
+    else:
+        # Each device runs the single-device program on its own slice of the flights (dispatched
+        # asynchronously, so the devices run in parallel): the program XLA's SPMD partitioner makes
+        # of the whole batch (and shard_map's or pmap's, which go through the same multi-partition
+        # pipeline) rewrites a few ops differently from the single-device program (e.g. a division
+        # by a square root, a chain of products by constants), which changes a flight's rows in their
+        # last bits with the device count, and the closed loop amplifies that (issue 20). The rows and
+        # states are joined into arrays split over the mesh, as before.
+        per = sharding.device_slices((model, hf, cp, sc, batch_trajs, batch_keys), mesh)
+        dev_states = [rollout.init_flights(m, c, scd, tr, k) for m, _, c, scd, tr, k in per]
+        states = sharding.join_flights(dev_states, mesh)
+
+        def dispatch(states, r0):
+            st_dev = sharding.device_slices(states, mesh)
+            outs = [
+                rollout.simulate_chunk(m, h, c, tr, st, jnp.int32(r0), scd, n_rows=s.chunk_rows)
+                for (m, h, c, scd, tr, _), st in zip(per, st_dev)
+            ]
+            return (
+                sharding.join_flights([o[0] for o in outs], mesh),
+                sharding.join_flights([o[1] for o in outs], mesh, axis=1),
+            )
 
     starts = list(range(0, T, s.chunk_rows))
     nxt = dispatch(states, starts[0])
