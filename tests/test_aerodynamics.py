@@ -79,6 +79,7 @@ def test_steady_flight_drag_balance(sim, engine):
     np.testing.assert_allclose(tilt.mean(), alpha, rtol=0.03)  # the 0.06 m/s² of the turn adds 0.3° at most
 
 
+@pytest.mark.slow  # two MJX compiles of its own
 def test_still_air_is_zero_wind_not_no_drag(sim):
     """environment=calm and environment=windy with no wind, turbulence or gusts fly the same rows."""
     trajs = _big_circle(sim)

@@ -30,6 +30,7 @@ def rows_at_batch(s, job, model, cp, keys, B: int) -> dict:
     return jax.tree_util.tree_map(lambda *c: np.concatenate(c), *out)
 
 
+@pytest.mark.slow  # three compiles; the MJX job test below keeps the property in the CI suite
 def test_rows_are_the_same_bits_at_batch_1_7_and_64(tmp_path, default_region):
     """The closed loop (controller on the onboard EKF) turns a last-bit difference into centimetres
     within seconds, so only bitwise equality is a real test here."""

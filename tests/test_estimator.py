@@ -67,6 +67,7 @@ def test_tracking_is_realistic(sim, est_flown):
     assert np.all(true < np.sqrt(est**2 + ctrl**2) + 0.5), (true, est, ctrl)
 
 
+@pytest.mark.slow  # a compile of its own
 def test_gps_outage_drifts_and_recovers_as_the_covariance_says(sim):
     sensors = sensor_suite(**{"gps.dropout.rate_per_s": 0.04, "gps.dropout.duration_s": [8.0, 8.0]})
     rows = _fly(sim, seconds=40.0, sensors=sensors, seed=7)

@@ -79,15 +79,15 @@ def killed_run(out: Path, point: str, n: int, xla_cache: Path) -> subprocess.Com
 
 
 # (kill point, call number, what the killed run must have left behind). Each killed run is a fresh
-# process (about 25 s of imports and tracing on a 2-core CPU), so the CI suite kills at the point
-# that leaves the most behind (a spool, a half-written frame, a journal with one batch) and the
-# others are in the slow set (pytest -m slow).
+# process (about 25-60 s of imports, tracing and compiling on a 2-core CPU), so they are in the slow
+# set (pytest -m slow); the CI suite keeps the in-process faults below (full disk, corruption, a
+# second run, the size check).
 _slow = pytest.mark.slow
 KILLS = [
     pytest.param("journal", 1, "no manifest", id="journal", marks=_slow),  # claimed, nothing written yet
     pytest.param("spool", 2, "spool", id="spool", marks=_slow),  # the first batch half simulated
     pytest.param("shard", 2, "half shard", id="shard", marks=_slow),  # the second shard half on disk
-    pytest.param("frames", 40, "half frame", id="frames"),  # the second batch's frames (the first writes 32)
+    pytest.param("frames", 40, "half frame", id="frames", marks=_slow),  # batch 2 frames (batch 1 writes 32)
     pytest.param("complete", 1, "incomplete", id="complete", marks=_slow),  # all written but the final manifest
 ]
 
