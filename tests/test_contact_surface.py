@@ -226,6 +226,7 @@ def test_contact_touch_inactive_slots(terrain):
         touch.contact_touch(mjx.make_data(m_free))
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_contact_mode_rollout_flags_what_mujoco_touches(terrain):
     """In contact mode the rollout's crash flag follows MuJoCo: a vehicle hovering 0.1 m into the
     ridge cell's triangles (150 m above its bilinear surface) is crashed at once, one hovering 50 m

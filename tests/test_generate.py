@@ -177,6 +177,7 @@ def test_rerun_resumes_and_refuses_a_different_dataset(dataset, tmp_path):
     assert json.loads((out / "manifest.json").read_text())["summary"]["rows"] == 6 * 401
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_crashed_flights_are_flagged_in_manifest_and_rows(tmp_path, default_region):
     # A touch tolerance larger than the clearance makes every flight touch on its first step.
     # (4 flights: the tiny job's batch shape, so its compiled programs serve; the tolerance is a leaf.)

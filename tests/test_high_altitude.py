@@ -69,6 +69,7 @@ def test_nadir_frames_from_1500_m_register_to_the_map(default_region):
         assert np.hypot(*r["error_xy_m"]) < 5 * r["gsd_m"] and r["precision"] > 0.3
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_the_preset_flies_on_a_users_dem_and_orthophoto(tmp_path):
     from rfodg_jax.job.generate import generate
 

@@ -109,6 +109,7 @@ def test_altitude_references_resolve_against_the_dem(tmp_path):
     assert recs[0]["speeds_mps"][1] == 5.0 and recs[0]["speeds_mps"][2] == 10.0
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_reference_flies_straight_legs_stops_at_holds_and_blends_corners_inside_the_acceptance_radius():
     """PX4 multicopter semantics on the planned reference: straight legs, a stop (and the 10 s hold)
     at a waypoint with a hold time, every other corner passed inside the acceptance radius, speed,

@@ -297,6 +297,7 @@ def test_frames_register_to_the_orthophoto_with_sift(default_scene):
         )
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_appearance_variations_change_frames_reproducibly(default_scene):
     region, scene = default_scene
     cam = rm.camera_for(sensor_suite().camera)

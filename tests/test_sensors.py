@@ -65,6 +65,7 @@ def test_hover_reads_plus_g_on_body_z(sim):
     np.testing.assert_allclose(rows["imu_meas"][..., 3:], 0.0, atol=1e-4)
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_imu_white_noise_sigma(sim, trajs, clean):
     s = sensor_suite(
         **{
@@ -269,6 +270,7 @@ def test_rates_stamps_on_each_sensors_own_grid(sim, trajs):
     np.testing.assert_allclose(rows["baro_meas"][:, 0, 1], z_at, atol=5e-3)
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_dropouts_write_nan_and_keep_the_last_good_stamp(sim, trajs):
     s = sensor_suite(**{"gps.dropout.rate_per_s": 0.3, "gps.dropout.duration_s": [1.0, 2.0]})
     rows, _ = run_flights(sim, trajs, 20.0, sensors=s)

@@ -89,6 +89,7 @@ def _series(wcfg, V, h, dt, n_steps, n_series=128, seed=0):
     return np.asarray(x)[:, n_steps // 10 :], np.asarray(sigma), np.asarray(L)  # drop the start-up
 
 
+@pytest.mark.slow  # CI budget: a compile of its own (runs with pytest -m slow)
 def test_dryden_variances_correlation_lengths_and_spectra():
     wcfg = W.WindConfig(enabled=True, turbulence="moderate")
     V, h, dt = 10.0, 50.0, 0.02
