@@ -123,6 +123,7 @@ def export_hf(ds: Dataset, out, flights=None, cfg=None) -> Path:
         raise DatasetError(f"{out} is not empty and holds no Hugging Face export: refusing to replace it")
     half = int(round(window_s * ds.row_rate_hz / 2))
     feats = features(2 * half + 1, map_crop)
+    ds.check_shards(flights)  # verified here once: the generator's own Dataset need not hash them again
     work = out.with_name(f"{out.name}.tmp-{os.getpid()}")
     shutil.rmtree(work, ignore_errors=True)
     try:
@@ -135,7 +136,7 @@ def export_hf(ds: Dataset, out, flights=None, cfg=None) -> Path:
                 "flights": None if flights is None else tuple(int(f) for f in flights),
                 "map_crop": map_crop.as_dict() if map_crop is not None else None,
                 "window_s": window_s,
-                "verify": ds.verify,
+                "verify": False,
             },
             fingerprint=f"rfodg-{ds.manifest.get('fingerprint', 'x')}-{os.getpid()}",
         )
