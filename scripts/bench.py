@@ -416,12 +416,18 @@ class _RssSampler:
         self._thread.join()
 
 
-def bench_e2e(flights: int, seconds: float, overrides=()) -> dict:
+def bench_e2e(flights: int, seconds: float, overrides=(), code: Path | None = None) -> dict:
+    """One ``generate.py`` job to disk in a child process. ``code``: the root of another tree (e.g.
+    an earlier commit's ``rfodg_jax`` and ``scripts``) whose job to run instead, for a baseline on
+    the same machine in the same run."""
+    env = None
+    if code is not None:
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")])}
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "ds"
         cmd = [
             sys.executable,
-            str(Path(__file__).with_name("generate.py")),
+            str((code / "scripts" if code is not None else Path(__file__).parent) / "generate.py"),
             f"trajectory.num_flights={flights}",
             f"trajectory.duration_s={seconds}",
             f"output.dir={out}",
@@ -429,7 +435,7 @@ def bench_e2e(flights: int, seconds: float, overrides=()) -> dict:
             *overrides,
         ]
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
         sampled = _RssSampler(proc.pid)
         _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak memory, not every child's
         sampled.stop()
@@ -444,6 +450,7 @@ def bench_e2e(flights: int, seconds: float, overrides=()) -> dict:
     cfg = m["config"]
     return {
         "bench": "e2e",
+        "code": str(code) if code is not None else "this tree",
         "engine": cfg["physics"].get("engine", "mjx"),
         "overrides": list(overrides),
         "png_compression": cfg["render"]["png_compression"],
@@ -458,6 +465,10 @@ def bench_e2e(flights: int, seconds: float, overrides=()) -> dict:
         "rows": rows,
         "frames": m["summary"]["frames"],
         "frames_per_s": m["summary"]["frames"] / wall,
+        # the same over the job's time after its set-up (start-up, region, plan and compile-ahead left out)
+        "rows_per_s_after_setup": rows / (m["summary"]["wall_time_s"] - m["summary"]["stage_s"]["setup"]),
+        "frames_per_s_after_setup": m["summary"]["frames"]
+        / (m["summary"]["wall_time_s"] - m["summary"]["stage_s"]["setup"]),
         "shard_bytes_per_row": size / rows,
         "dataset_mb": total / 2**20,
         "peak_host_mb": sampled.peak_mb,
@@ -847,9 +858,29 @@ def main():
     ap.add_argument(
         "--e2e-set",
         nargs="*",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="extra overrides for the end-to-end runs, e.g. physics.engine=rigid_body; given several times, "
+        "every flight count runs once with each group (and the ceilings are measured once for all)",
+    )
+    ap.add_argument(
+        "--e2e-baseline",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also run the end-to-end jobs of another tree (DIR/rfodg_jax, DIR/scripts/generate.py, e.g. an "
+        "earlier commit's `git archive`), for a baseline in the same run",
+    )
+    ap.add_argument(
+        "--e2e-baseline-set",
+        nargs="*",
         default=[],
         metavar="KEY=VALUE",
-        help="extra overrides for every end-to-end run, e.g. physics.engine=rigid_body",
+        help="overrides for the baseline's runs (keys the other tree knows)",
+    )
+    ap.add_argument(
+        "--e2e-baseline-flights", type=int, nargs="*", default=None, help="flight counts for the baseline (default: --e2e)"
     )
     ap.add_argument(
         "--scaling",
@@ -878,6 +909,7 @@ def main():
     ap.add_argument("--heightfield", type=Path, help="rollout / breakdown on a heightfield saved by --save-heightfield")
     ap.add_argument("--save-heightfield", type=Path, help="save the default region's heightfield (.npz) and exit")
     a = ap.parse_args()
+    a.e2e_set = a.e2e_set or [[]]
 
     if a.heightfield is not None:  # a saved heightfield: no GDAL needed (a bare accelerator machine)
         region = _SavedRegion(a.heightfield)
@@ -966,11 +998,17 @@ def main():
                 f"{r['rollout_rows_per_s_on_device']:.3g} ({r['stream_fraction_of_rollout']:.0%})",
                 flush=True,
             )
-    for n in a.e2e:
-        r = bench_e2e(n, a.e2e_seconds, a.e2e_set)
+    e2e_runs = [(n, group, None) for group in a.e2e_set for n in a.e2e]
+    if a.e2e_baseline is not None:
+        flights = a.e2e if a.e2e_baseline_flights is None else a.e2e_baseline_flights
+        e2e_runs += [(n, a.e2e_baseline_set, a.e2e_baseline) for n in flights]
+    for n, group, code in e2e_runs:
+        r = bench_e2e(n, a.e2e_seconds, group, code)
         results.append(r)
         print(
-            f"  e2e flights={n} {r['rows_per_s']:.3g} rows/s {r['frames_per_s']:.3g} frames/s wall {r['wall_s']} s",
+            f"  e2e {r['code']} flights={n} {' '.join(group)}: {r['rows_per_s']:.3g} rows/s {r['frames_per_s']:.3g} "
+            f"frames/s wall {r['wall_s']} s ({r['rows_per_s_after_setup']:.3g} rows/s, "
+            f"{r['frames_per_s_after_setup']:.3g} frames/s after set-up; stages {r['stage_s']})",
             flush=True,
         )
 
@@ -979,11 +1017,11 @@ def main():
         for factor, value, over in scaling_grid(base_n, base_s):
             n = next((int(o.split("=")[1]) for o in over if o.startswith("trajectory.num_flights=")), base_n)
             sec = next((float(o.split("=")[1]) for o in over if o.startswith("trajectory.duration_s=")), base_s)
-            r = bench_e2e(n, sec, [*a.e2e_set, *over])
+            r = bench_e2e(n, sec, [*a.e2e_set[0], *over])
             r.update({"bench": "scaling", "factor": factor, "value": value})
             results.append(r)
             print(f"  scaling {factor}={value}: wall {r['wall_s']} s, peak host {r['peak_host_mb']:.0f} MB", flush=True)
-        base = bench_e2e(base_n, base_s, list(a.e2e_set))
+        base = bench_e2e(base_n, base_s, list(a.e2e_set[0]))
         for factor in ("flights", "duration_s", "camera_hz", "image_px"):
             value = {"flights": base_n, "duration_s": base_s, "camera_hz": 1.0, "image_px": 320 * 240}[factor]
             results.append({**base, "bench": "scaling", "factor": factor, "value": value, "base": True})
