@@ -880,7 +880,11 @@ def main():
         help="overrides for the baseline's runs (keys the other tree knows)",
     )
     ap.add_argument(
-        "--e2e-baseline-flights", type=int, nargs="*", default=None, help="flight counts for the baseline (default: --e2e)"
+        "--e2e-baseline-flights",
+        type=int,
+        nargs="*",
+        default=None,
+        help="flight counts for the baseline (default: --e2e)",
     )
     ap.add_argument(
         "--scaling",
