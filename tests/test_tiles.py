@@ -455,3 +455,36 @@ def test_bench_tile_switch_reports_the_stages(utm_region):
     assert r["window_nodes"] == [sy, sx] and r["ortho_px"] == [5 * sy, 5 * sx]
     assert r["device_bytes"] == tiles.window_device_bytes(sy, sx, 5, physics_hfield=False)
     assert dataclasses.asdict(plan.tiles[0])["window"] == plan.tiles[0].window
+
+
+def test_ortho_tiles_have_averaged_overviews_the_vrt_reads(tmp_path):
+    """The per-tile orthophoto GeoTIFFs carry averaged overviews (as ``gdaladdo -r average``), and
+    GDAL serves a decimated read of the VRT over them from those overviews: a nearest-neighbour
+    read at half size returns the 2×2 means, not every other pixel."""
+    import rasterio
+    from rasterio.enums import Resampling
+
+    from rfodg_jax.terrain.region import write_geotiff
+
+    rng = np.random.default_rng(3)
+    frame = WorldFrame(origin_lat=21.2861, origin_lon=40.2247)  # the local transverse Mercator
+    h, w = 512, 1024
+    rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)  # noise: means and picks differ
+    sources = []
+    for k in range(2):
+        grid = WorldGrid(frame, x_left_m=k * 512 * 0.5, y_top_m=256.0, res_m=0.5, ny=h, nx=512)
+        p = tmp_path / f"t{k}.tif"
+        write_geotiff(p, rgb[:, k * 512 : (k + 1) * 512], grid, overviews=True)
+        sources.append((p, k * 512, 0, 512, h))
+        with rasterio.open(p) as ds:
+            assert ds.overviews(1) == [2, 4]
+            assert ds.tags(ns="rio_overview")["resampling"] == "average"
+            assert np.array_equal(np.moveaxis(ds.read(), 0, -1), rgb[:, k * 512 : (k + 1) * 512])
+    whole = WorldGrid(frame, x_left_m=0.0, y_top_m=256.0, res_m=0.5, ny=h, nx=w)
+    vrt = tmp_path / "ortho.vrt"
+    tiles.write_vrt(vrt, sources, w, h, frame.crs, whole.transform, "uint8", 3, mask=True)
+    mean2 = rgb.reshape(h // 2, 2, w // 2, 2, 3).astype(np.float64).mean(axis=(1, 3))
+    with rasterio.open(vrt) as ds:
+        half = np.moveaxis(ds.read(out_shape=(3, h // 2, w // 2), resampling=Resampling.nearest), 0, -1)
+    assert np.abs(half.astype(np.float64) - mean2).max() <= 1.0
+    assert not np.array_equal(half, rgb[::2, ::2])

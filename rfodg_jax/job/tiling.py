@@ -410,14 +410,15 @@ def ortho_tile_name(tile: tiles.Tile) -> str:
 
 def write_ortho_tile(out: Path, plan: tiles.TilePlan, tile: tiles.Tile, region: Region) -> None:
     """The tile's core of the orthophoto (the cores partition the region: every pixel once), as a
-    GeoTIFF on the world grid, then ``region/ortho.vrt`` over every core written so far."""
+    GeoTIFF on the world grid with averaged overviews (GDAL reads the VRT's decimated views from
+    them), then ``region/ortho.vrt`` over every core written so far."""
     f = plan.ortho_factor
     (r0, r1, c0, c1), (w0, _, v0, _) = tile.core, tile.window
     rgb = region.ortho_rgb[(r0 - w0) * f : (r1 - w0) * f, (c0 - v0) * f : (c1 - v0) * f]
     grid = tiles.window_grid(plan.grid, tile.core).refined(f)
     path = out / ortho_tile_name(tile)
     path.parent.mkdir(parents=True, exist_ok=True)
-    terrain.write_geotiff(path, np.ascontiguousarray(rgb), grid)
+    terrain.write_geotiff(path, np.ascontiguousarray(rgb), grid, overviews=True)
     write_ortho_vrt(out, plan)
 
 

@@ -473,8 +473,12 @@ def _resampling_record(crs, transform, shape, grid: WorldGrid, oversample: int) 
 # Writing
 
 
-def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None):
+def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None, overviews: bool = False):
     """Write a north-up (H, W) or (H, W, bands) array on ``grid`` as a tiled, compressed GeoTIFF.
+
+    ``overviews``: also internal overviews at factors 2, 4, … down to about one 256² block
+    (averaged, as ``gdaladdo -r average`` makes them), so GIS viewers and decimated reads, a VRT's
+    over such files too, need not read every pixel.
 
     Written to a temporary name and renamed, so the file is complete or absent."""
     path = Path(path)
@@ -482,6 +486,19 @@ def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None):
     profile = geotiff_profile(grid, arr.shape[0], arr.dtype.name, nodata)
     with atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as ds:
         ds.write(arr)
+        factors = overview_factors(grid.nx, grid.ny) if overviews else []
+        if factors:
+            ds.build_overviews(factors, rasterio.enums.Resampling.average)
+            ds.update_tags(ns="rio_overview", resampling="average")
+
+
+def overview_factors(width_px: int, height_px: int, block_px: int = 256) -> list[int]:
+    """Overview factors 2, 4, … while the smaller side stays above one block."""
+    factors, f = [], 2
+    while min(width_px, height_px) / f >= block_px / 2 and min(width_px, height_px) > block_px:
+        factors.append(f)
+        f *= 2
+    return factors
 
 
 def geotiff_profile(grid: WorldGrid, bands: int, dtype: str, nodata=None) -> dict:
