@@ -168,6 +168,15 @@ def _check_vrt_sources(p: Path, top: Path, what: str, seen: set) -> None:
         _check_vrt_sources(sp, top, what, seen)
 
 
+def _open_options(p, local: bool) -> dict:
+    """GTiff decodes blocks on all cores with NUM_THREADS; GDAL's VRT driver takes that open option
+    only from GDAL 3.10 on and warns before (a mosaic's GeoTIFF sources then decode on one core)."""
+    gdal = tuple(int(v) for v in rasterio.__gdal_version__.split(".")[:2])
+    if local and gdal < (3, 10) and is_vrt(p):
+        return {}
+    return {"NUM_THREADS": "ALL_CPUS"}
+
+
 def open_raster(path, what: str, allow_remote: bool = False):
     """The open rasterio dataset at ``path``; ``what`` ("DEM", "DSM", "orthophoto") names it in errors.
     Remote and virtual paths (and VRTs that read them) are refused unless ``allow_remote`` (the
@@ -184,7 +193,7 @@ def open_raster(path, what: str, allow_remote: bool = False):
     else:
         p = s
     try:
-        ds = rasterio.open(p, NUM_THREADS="ALL_CPUS")  # GTiff decodes blocks on all cores
+        ds = rasterio.open(p, **_open_options(p, local))
     except rasterio.errors.RasterioIOError as e:
         raise TerrainError(f"{what} file {p} is not a raster rasterio can read: {e}") from None
     if not allow_remote:
