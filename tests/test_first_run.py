@@ -92,3 +92,76 @@ def test_killed_generation_never_looks_complete(small_region, tmp_path):
     assert again is not None and again.tmp != pending.tmp
     again.abandon()
     pending.abandon()
+
+
+# --- XLA's CPU code at LLVM level 1 where JAX can only use the CPU (core/_xla_flags.py) -------------
+
+FLAGS_FILE = Path(__file__).resolve().parents[1] / "rfodg_jax" / "core" / "_xla_flags.py"
+
+
+def _flags_chosen(tmp_path, env_extra: dict, plugin: str | None = None) -> str:
+    """XLA_FLAGS after the flags module runs in a fresh interpreter (loaded from its file, so nothing
+    else of the package or JAX is imported); ``plugin``: a stand-in module of the ``jax_plugins``
+    namespace, as a JAX GPU plugin installs one."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_PLATFORMS", "XLA_FLAGS", "PYTHONPATH")}
+    if plugin is not None:
+        (tmp_path / "jax_plugins" / plugin).mkdir(parents=True)
+        (tmp_path / "jax_plugins" / plugin / "__init__.py").write_text("")
+        env["PYTHONPATH"] = str(tmp_path)
+    env.update(env_extra)
+    code = (
+        "import importlib.util, os; "
+        f"s = importlib.util.spec_from_file_location('f', {str(FLAGS_FILE)!r}); "
+        "s.loader.exec_module(importlib.util.module_from_spec(s)); print(os.environ['XLA_FLAGS'])"
+    )
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.strip()
+
+
+def test_llvm_level_1_only_where_jax_can_only_use_the_cpu(tmp_path):
+    level1 = "--xla_backend_optimization_level=1"
+    assert level1 in _flags_chosen(tmp_path / "a", {"JAX_PLATFORMS": "cpu"})
+    assert level1 not in _flags_chosen(tmp_path / "b", {"JAX_PLATFORMS": "cuda"})
+    assert level1 not in _flags_chosen(tmp_path / "c", {"JAX_PLATFORMS": "cuda,cpu"})
+    # no JAX_PLATFORMS: a CUDA or ROCm plugin installed means a GPU may be used
+    assert level1 not in _flags_chosen(tmp_path / "d", {}, plugin="xla_cuda13")
+    assert level1 not in _flags_chosen(tmp_path / "e", {}, plugin="xla_rocm")
+    assert level1 in _flags_chosen(tmp_path / "f", {}, plugin="some_other_plugin")
+    # a user's own level is kept
+    own = _flags_chosen(tmp_path / "g", {"JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_backend_optimization_level=3"})
+    assert "--xla_backend_optimization_level=3" in own and level1 not in own
+
+
+@pytest.mark.slow
+def test_llvm_level_1_writes_the_same_dataset_as_level_3(tmp_path):
+    """The flag changes how LLVM optimises, not what XLA computes: a small job with frames (and the
+    closed loop on the onboard EKF, which amplifies any last-bit difference) writes the same shards
+    and the same PNGs, byte for byte, at LLVM level 1 (the CPU default) and level 3."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    job = ["trajectory.num_flights=3", "trajectory.duration_s=4", "output.progress=false", "sensors.camera.rate_hz=2"]
+    out = {}
+    for level in ("1", "3"):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env.update(JAX_PLATFORMS="cpu", RFODG_XLA_CACHE="0", XLA_FLAGS=f"--xla_backend_optimization_level={level}")
+        out[level] = tmp_path / f"o{level}"
+        r = subprocess.run(
+            [sys.executable, str(repo / "scripts" / "generate.py"), *job, f"output.dir={out[level]}"],
+            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr[-3000:]
+    m1, m3 = (json.loads((out[k] / "manifest.json").read_text()) for k in ("1", "3"))
+    assert [s["sha256"] for s in m1["shards"]] == [s["sha256"] for s in m3["shards"]]
+    pngs = sorted(p.relative_to(out["1"]) for p in (out["1"] / "data_recordings").rglob("*.png"))
+    assert len(pngs) == m1["summary"]["frames"] > 0
+    for p in pngs:
+        assert (out["1"] / p).read_bytes() == (out["3"] / p).read_bytes(), p

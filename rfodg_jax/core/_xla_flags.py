@@ -20,11 +20,22 @@ the same rows and frames bit for bit (docs/performance.md#the-default-job). XLA 
 does not know, and newer XLA drops this one, so it is only added for the jaxlib releases known to
 have it (0.5 to 0.10).
 
+Where JAX can only run on the CPU (no GPU or TPU plugin installed, or ``JAX_PLATFORMS=cpu``),
+LLVM optimises XLA's CPU code at level 1 instead of 3 (``--xla_backend_optimization_level=1``):
+XLA's own HLO optimisations and fusion are unchanged, so the programs compute the same thing, and
+compiling them is most of a small job's time on a fresh machine. On the default job (2-core CPU,
+jax 0.10.2, empty caches) the first run took 49.3 and 44.4 s against 59.3 and 53.2 s at level 3
+(interleaved), set-up 25 / 21 s against 34 / 30 s, with simulation and rendering as fast and every
+row and frame the same bit for bit (docs/performance.md#the-default-job). On an accelerator machine
+the flag is left alone: it would also apply to the GPU backend's code generation.
+
 A user's own XLA_FLAGS are kept; a flag is only added when absent.
 """
 
 import importlib.metadata
+import importlib.util
 import os
+import pkgutil
 import platform
 
 
@@ -36,7 +47,25 @@ def _jaxlib_minor() -> tuple[int, int] | None:
         return None
 
 
+def _cpu_only() -> bool:
+    """JAX can only pick the CPU: JAX_PLATFORMS names only it, or no accelerator plugin is installed
+    (the CUDA and ROCm plugins are modules of the ``jax_plugins`` namespace; TPUs come with libtpu)."""
+    platforms = [p.strip().lower() for p in os.environ.get("JAX_PLATFORMS", "").split(",") if p.strip()]
+    if platforms:
+        return platforms == ["cpu"]
+    if importlib.util.find_spec("libtpu") is not None:
+        return False
+    spec = importlib.util.find_spec("jax_plugins")
+    if spec is None or not spec.submodule_search_locations:
+        return True
+    return not any(
+        m.name.startswith(("xla_cuda", "xla_rocm")) for m in pkgutil.iter_modules(spec.submodule_search_locations)
+    )
+
+
 _FLAGS = {"xla_cpu_enable_concurrency_optimized_scheduler": "false"}
+if _cpu_only():
+    _FLAGS["xla_backend_optimization_level"] = "1"
 if platform.machine().lower() in ("x86_64", "amd64"):
     _FLAGS["xla_cpu_max_isa"] = "AVX"
     if (0, 5) <= (_jaxlib_minor() or (0, 0)) <= (0, 10):
