@@ -493,7 +493,8 @@ def write_geotiff(path, data: np.ndarray, grid: WorldGrid, nodata=None, overview
 
 
 def overview_factors(width_px: int, height_px: int, block_px: int = 256) -> list[int]:
-    """Overview factors 2, 4, … while the smaller side stays above one block."""
+    """Overview factors 2, 4, … for a raster larger than one block, down to the last overview whose
+    smaller side is still at least half a block (GDAL's own default also stops near one block)."""
     factors, f = [], 2
     while min(width_px, height_px) / f >= block_px / 2 and min(width_px, height_px) > block_px:
         factors.append(f)
