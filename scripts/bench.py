@@ -1101,7 +1101,6 @@ def main():
             print(
                 f"{'':8} {r['batch']:>7} {r['vmap_frames']:>5} {r['agl_m']!s:>7} {r['texture_filter']:>9} "
                 f"{r['march']:>10} {r['frames_per_s']:>10.3g} "
-                f""
                 f"{r.get('render_png_frames_per_s', float('nan')):>9.3g} {r.get('png_kb_per_frame', float('nan')):>8.1f} {r['compile_s']:>9} {vs}"
             )
     if ceilings:

@@ -23,6 +23,15 @@ from rfodg_jax.terrain import region as terrain
 
 CFG = rm.RenderConfig()
 
+# every appearance component on, each at one fixed value (ranges of one point)
+APPEARANCE_ON = {
+    "sun": {"enabled": True, "azimuth_deg": [120, 120], "elevation_deg": [30, 30], "ambient": 0.35},
+    "season": {"enabled": True, "hue_shift_deg": [10, 10], "saturation": [0.7, 0.7]},
+    "haze": {"enabled": True, "visibility_km": [1.0, 1.0], "rgb": [0.78, 0.80, 0.84]},
+    "exposure": {"enabled": True, "ev": [0.3, 0.3], "gamma": [1.1, 1.1]},
+    "noise": {"enabled": True, "sigma": [0.02, 0.02]},
+}
+
 
 quat_rpy = rpy_to_quat_wxyz  # w x y z of R = Rz(yaw) Ry(pitch) Rx(roll)
 
@@ -307,17 +316,10 @@ def test_appearance_variations_change_frames_reproducibly(default_scene):
     p = np.array([[300.0, 100.0, float(height_at(hf, 300.0, 100.0)) + 90.0]] * 2)
     q = np.array([[1.0, 0, 0, 0]] * 2)
     base = np.asarray(render(CFG, scene, cam, p, q)["rgb"])
-    on = {
-        "sun": {"enabled": True, "azimuth_deg": [120, 120], "elevation_deg": [30, 30], "ambient": 0.35},
-        "season": {"enabled": True, "hue_shift_deg": [10, 10], "saturation": [0.7, 0.7]},
-        "haze": {"enabled": True, "visibility_km": [1.0, 1.0], "rgb": [0.78, 0.80, 0.84]},
-        "exposure": {"enabled": True, "ev": [0.3, 0.3], "gamma": [1.1, 1.1]},
-        "noise": {"enabled": True, "sigma": [0.02, 0.02]},
-    }
     from omegaconf import OmegaConf
 
-    for comp in on:
-        acfg = app.AppearanceConfig.from_cfg(OmegaConf.create({comp: on[comp]}))
+    for comp in APPEARANCE_ON:
+        acfg = app.AppearanceConfig.from_cfg(OmegaConf.create({comp: APPEARANCE_ON[comp]}))
         vals = app.draw(acfg, jax.random.PRNGKey(3))
         assert set(vals) == {n for n, _ in acfg.ranges}
         look = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (2,)), app.to_internal(vals))
@@ -333,7 +335,7 @@ def test_appearance_variations_change_frames_reproducibly(default_scene):
         else:
             assert np.array_equal(a[0], a[1])
     # The sun over flat ground keeps its brightness (the shading is relative to level ground).
-    acfg = app.AppearanceConfig.from_cfg(OmegaConf.create({"sun": on["sun"]}))
+    acfg = app.AppearanceConfig.from_cfg(OmegaConf.create({"sun": APPEARANCE_ON["sun"]}))
     look = app.to_internal(app.draw(acfg, jax.random.PRNGKey(0)))
     assert abs(float(app.sun_shade(acfg, look, jnp.array([0.0, 0.0, 1.0]))) - 1.0) < 1e-6
 
@@ -521,14 +523,7 @@ def test_soa_appearance_triangles_and_big_grids_are_the_unrolled_frames(monkeypa
 
     scene, cams, views = _ridge_views()
     scene = rm.Scene(with_surface(scene.hf, "triangles"), scene.tex, scene.z_lo_pyr, scene.z_hi_pyr, scene.bounds_m)
-    on = {
-        "sun": {"enabled": True, "azimuth_deg": [120, 120], "elevation_deg": [30, 30], "ambient": 0.35},
-        "season": {"enabled": True, "hue_shift_deg": [10, 10], "saturation": [0.7, 0.7]},
-        "haze": {"enabled": True, "visibility_km": [1.0, 1.0], "rgb": [0.78, 0.80, 0.84]},
-        "exposure": {"enabled": True, "ev": [0.3, 0.3], "gamma": [1.1, 1.1]},
-        "noise": {"enabled": True, "sigma": [0.02, 0.02]},
-    }
-    acfg = app.AppearanceConfig.from_cfg(OmegaConf.create(on))
+    acfg = app.AppearanceConfig.from_cfg(OmegaConf.create(APPEARANCE_ON))
     look = jax.tree_util.tree_map(lambda v: v[None], app.to_internal(app.draw(acfg, jax.random.PRNGKey(3))))
     keys = jax.random.split(jax.random.PRNGKey(1), 1)
     # a fresh jit per run, so that the patched limit is traced rather than a cached program reused
