@@ -100,9 +100,9 @@ FLAGS_FILE = Path(__file__).resolve().parents[1] / "rfodg_jax" / "core" / "_xla_
 
 
 def _flags_chosen(tmp_path, env_extra: dict, plugin: str | None = None) -> str:
-    """XLA_FLAGS after the flags module runs in a fresh interpreter (loaded from its file, so nothing
-    else of the package or JAX is imported); ``plugin``: a stand-in module of the ``jax_plugins``
-    namespace, as a JAX GPU plugin installs one."""
+    """XLA_FLAGS after the flags module runs in a fresh interpreter without site-packages (loaded
+    from its file, so nothing else of the package or JAX is imported); ``plugin``: a stand-in module
+    of the ``jax_plugins`` namespace, as a JAX GPU plugin installs one."""
     import os
     import subprocess
     import sys
@@ -118,7 +118,8 @@ def _flags_chosen(tmp_path, env_extra: dict, plugin: str | None = None) -> str:
         f"s = importlib.util.spec_from_file_location('f', {str(FLAGS_FILE)!r}); "
         "s.loader.exec_module(importlib.util.module_from_spec(s)); print(os.environ['XLA_FLAGS'])"
     )
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    # -S: no site-packages, so only the stand-in (not a plugin this machine may have) is seen
+    r = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     return r.stdout.strip()
 
