@@ -44,14 +44,9 @@ def _load_heights(src: TerrainSource, pending: default_region.PendingRegion) -> 
     """The default region's heights while its orthophoto is being made: the region
     :func:`load_terrain` gives, bitwise the same heights (the same loader, on the same DEM file),
     with the orthophoto's grid and paths but no pixels (``ortho_rgb`` None)."""
-    heights = terrain.load_region(
-        pending.dem,
-        None,  # a shaded relief on the DEM's own grid (cheap), dropped
-        resolution_m=src.resolution_m,
-        dsm_path=src.dsm,
-        oversample=src.oversample,
-        allow_remote=src.allow_remote,
-    )
+    kw = src.load_kwargs()  # the same loader's arguments, less the orthophoto's (none is read)
+    del kw["ortho_resolution_m"], kw["relief_resolution_m"]
+    heights = terrain.load_region(pending.dem, None, **kw)  # a shaded relief on the DEM's own grid (cheap), dropped
     g = heights.grid
     dem, ortho = pending.final
     return dataclasses.replace(
