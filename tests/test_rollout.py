@@ -108,3 +108,39 @@ def test_mjx_terrain_contact_mode(sim, flown):
     # Lying on the ground, not sunk through it: bottom of the sphere within 0.3 m of the surface.
     gap = rows["pos_m"][-1, picks, 2] - sim["vehicle"].collision_radius_m - rows["terrain_m"][-1, picks]
     assert np.all(np.abs(gap) < 0.3), gap
+
+
+@pytest.mark.parametrize("substeps, traces", [(1, 1), (2, 2)])
+def test_the_row_loop_traces_no_loop_of_no_turns(sim, monkeypatch, substeps, traces):
+    """A row is its own physics step plus ``substeps - 1`` more in a loop. With one step a row (the
+    default) there is no loop: JAX would trace one of no turns all the same, a whole second flight
+    step (seconds of a first run's set-up) that lowering then drops. Traced, not compiled."""
+    import jax
+    from conftest import sensor_suite
+
+    from rfodg_jax.flights.placement import flight_keys
+    from rfodg_jax.physics import rollout
+    from rfodg_jax.physics.engines import rigid_body
+
+    calls = []
+    real = rollout.flight_step
+
+    def counted(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(rollout, "flight_step", counted)
+    sc = rollout.StepConfig(
+        sensors=sensor_suite(physics_rate_hz=200.0 * substeps),
+        collision_radius_m=sim["vehicle"].collision_radius_m,
+        engine="rigid_body",
+        substeps=substeps,
+        estimator=None,
+        feedback="truth",
+        physics_rate_hz=200.0 * substeps,
+    )
+    tr = jax.tree_util.tree_map(jnp.asarray, place_flights(5, np.arange(BATCH), sim["hf"], PlacementConfig())[0])
+    model = rigid_body.build_model(sim["vehicle"], 0.005 / substeps)
+    states = rollout.init_flights.trace(model, sim["cp"], sc, tr, flight_keys(0, np.arange(BATCH))).out_info
+    rollout.simulate_chunk.trace(model, sim["hf"], sim["cp"], tr, states, jnp.int32(0), sc, n_rows=4)
+    assert len(calls) == traces

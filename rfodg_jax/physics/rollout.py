@@ -226,7 +226,8 @@ def simulate_chunk(model, hf, cp, trajs, states, row0, sc: StepConfig, *, n_rows
     def one_row(states, r):
         k0 = r * sc.substeps
         states, rows = vstep(trajs, states, k0)  # the row's own step records the row
-        states = jax.lax.fori_loop(1, sc.substeps, lambda i, s: vstep(trajs, s, k0 + i)[0], states)
+        if sc.substeps > 1:  # JAX traces a loop of no turns too: a whole second step's trace (3 s) for nothing
+            states = jax.lax.fori_loop(1, sc.substeps, lambda i, s: vstep(trajs, s, k0 + i)[0], states)
         return states, rows if pack is None else pack(rows)
 
     states, rows = jax.lax.scan(one_row, states, row0 + jnp.arange(n_rows, dtype=jnp.int32))
