@@ -604,3 +604,27 @@ def test_soa_frames_are_the_unrolled_frames_on_the_default_region(default_scene)
         assert moved[: 2 * n].max() == 0.0 and moved.max() < 0.005, (texture_filter, moved)
         hit = np.array([(d > 0).mean() for _, d in out["soa"]]).reshape(len(cams), n)
         assert hit[:2].min() == 1.0 and hit[2].min() > 0.0 and hit[2].max() < 1.0, hit  # sky in the last
+
+
+def test_frames_rendered_in_many_chunks_side_by_side_are_the_same_files(rendered, tmp_path, monkeypatch):
+    """The job renders a batch's frames in chunks of render.batch_frames, on the CPU several chunks
+    at once from host threads (stage.RenderStage.cpu_calls): in chunks of two frames, many calls
+    side by side, every frame and depth PNG is the one-call job's, byte for byte, under its name."""
+    from rfodg_jax.job.generate import generate
+    from rfodg_jax.render import stage
+
+    out = tmp_path / "chunks"
+    calls = []
+    real = stage.render_frames
+
+    def counted(*a, **k):
+        calls.append(a[3].shape[0])
+        return real(*a, **k)
+
+    monkeypatch.setattr(stage, "render_frames", counted)
+    generate(cfg(*FRAMES, "render.batch_frames=2", f"output.dir={out}"))
+    pngs = sorted(p.relative_to(rendered) for p in (rendered / "data_recordings").rglob("*.png"))
+    assert len(pngs) > 8 and set(calls) == {2} and len(calls) >= len(pngs) // 4  # frames and depths: many calls
+    assert sorted(p.relative_to(out) for p in (out / "data_recordings").rglob("*.png")) == pngs
+    for p in pngs:
+        assert (out / p).read_bytes() == (rendered / p).read_bytes(), p

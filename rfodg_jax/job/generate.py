@@ -179,16 +179,9 @@ def _render_stage_ahead(s: Settings, job) -> types.SimpleNamespace:
     :func:`rfodg_jax.render.texture.level_table`). One device, the whole region."""
     planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in job.n_rows))
     chunk = stage.chunk_frames(s.render, s.sensors.camera, planned)
-    g = job.region.ortho_grid
-    H, W = g.ny, g.nx
-    table, row = texture.level_table(H, W)
-    f32 = lambda v: jnp.asarray(v, jnp.float32)
-    tex = texture.Texture(
-        jax.ShapeDtypeStruct((row, W, 3), jnp.uint8), f32(g.x_left_m), f32(g.y_top_m), f32(g.res_m), tuple(table)
-    )
     return types.SimpleNamespace(
         rcfg=s.render,
-        scene=raymarch.make_scene(job.hf, tex),
+        scene=raymarch.make_scene(job.hf, texture.abstract_texture(job.region.ortho_grid)),
         cam=raymarch.camera_for(s.sensors.camera),
         chunk=chunk,
         vmap=stage.default_vmap_frames(s.vmap_frames, chunk),
@@ -207,8 +200,8 @@ def _same_render(ahead, rs) -> bool:
             ahead.rcfg == rs.rcfg
             and ahead.chunk == rs.chunk
             and ahead.vmap == rs.vmap
-            and jax.tree_util.tree_structure(ahead.scene) == jax.tree_util.tree_structure(rs.scene)
-            and spec(ahead.scene) == spec(rs.scene)
+            and jax.tree_util.tree_structure(ahead.scene) == jax.tree_util.tree_structure(rs.scene_spec)
+            and spec(ahead.scene) == spec(rs.scene_spec)
             and spec(ahead.cam) == spec(rs.cam)
         )
     except Exception:

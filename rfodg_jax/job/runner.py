@@ -11,6 +11,7 @@ killed run never trusts a shard whose frames are missing.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 import time
@@ -57,7 +58,7 @@ class BatchRunner:
         # One batch spreads over every local device (flights split, terrain and model replicated);
         # the compiled batch is padded to a multiple of the device count.
         self.mesh = sharding.flight_mesh() if s.shard else None
-        self.render_stage = self.writer = self.fbar = None
+        self.render_stage = self.writer = self.fbar = self.texture_pool = None
         # batches and shards: by position, inside each tile's flights for a tiled job
         self.batches = batches(s, job.segments)
         self.B_dev = compiled_batch(self.batches, self.mesh)
@@ -73,7 +74,12 @@ class BatchRunner:
             model, cp = physics_of(s, job.hf)
             self.model, self.hf_dev, self.cp = sharding.replicate((model, job.hf, cp), self.mesh)
             if s.rendering:
-                self._start_rendering(raymarch.make_scene(job.hf, texture.texture_of(job.region)))
+                # The texture (the orthophoto's mip pyramid: 1-3 s of a 2-core CPU) is made on a
+                # thread: the first frame needs it only once the first batch has flown.
+                spec = raymarch.make_scene(job.hf, texture.abstract_texture(job.region.ortho_grid))
+                self.texture_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rfodg-texture")
+                scene = self.texture_pool.submit(lambda: dataclasses.replace(spec, tex=texture.texture_of(job.region)))
+                self._start_rendering(scene, spec)
         else:
             # the first tile is the first batch to fly's (a resumed run skips the tiles whose
             # batches are all done: their terrain never reaches the device); none when all are done
@@ -125,7 +131,7 @@ class BatchRunner:
         self.stage_s["tile_switch"] = self.stage_s.get("tile_switch", 0.0) + time.time() - t0
         log.info("terrain tile %d (row %d, col %d) on the device in %.2f s", t, tile.row, tile.col, time.time() - t0)
 
-    def _start_rendering(self, scene) -> None:
+    def _start_rendering(self, scene, spec=None) -> None:
         s, job = self.s, self.job
         planned = int(sum(len(frame_rows(s.sensors.camera, int(n))) for n in job.n_rows))
         chunk = stage.chunk_frames(s.render, s.sensors.camera, planned)
@@ -157,6 +163,7 @@ class BatchRunner:
             chunk,
             stage.default_vmap_frames(s.vmap_frames, chunk),
             self.mesh,
+            scene_spec=spec,
         )
 
     def run(self) -> None:
@@ -188,6 +195,8 @@ class BatchRunner:
             self.shard_pool.shutdown(wait=True)
             if self.loader is not None:
                 self.loader.close()
+            if self.texture_pool is not None:
+                self.texture_pool.shutdown(wait=True)
             self.bar.close()
             if self.writer is not None:
                 self.writer.close()

@@ -8,6 +8,10 @@ the current one is copied back and handed to the PNG pool, so device and host wo
 
 from __future__ import annotations
 
+import collections
+import os
+from concurrent.futures import Future, ThreadPoolExecutor
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,24 +72,42 @@ class RenderStage:
         self,
         rcfg: RenderConfig,
         cam_cfg: CameraConfig,
-        scene: Scene,
+        scene: Scene | Future,
         cam: Camera,
         writer: FrameWriter,
         chunk_frames: int,
         vmap_frames: int,
         mesh=None,
+        scene_spec: Scene | None = None,
     ):
+        """``scene``: the scene, or a future of it (the texture still being made on a host thread:
+        the first frame waits for it, not the set-up); ``scene_spec``, then, a scene of the same
+        shapes (its texels a ``jax.ShapeDtypeStruct``: :func:`rfodg_jax.render.texture.abstract_texture`)."""
         self.rcfg, self.cam_cfg, self.writer = rcfg, cam_cfg, writer
         self.chunk, self.vmap = chunk_frames, vmap_frames
         # Frames side by side (vmap) split over the devices like flights; a lax.map over frames
         # (vmap_frames < chunk, the CPU's choice) stays on one device.
         self.mesh = mesh if vmap_frames == chunk_frames and chunk_frames % sharding.device_count(mesh) == 0 else None
-        self.scene, self.cam = sharding.replicate((scene, cam), self.mesh)
+        self.cam = sharding.replicate(cam, self.mesh)
+        # chunks rendered at once from host threads: on the CPU two (1.6x the frames/s of one on
+        # 2 cores, the same frames); an accelerator queues its calls and takes them one by one
+        self.cpu_calls = min(2, os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+        self.scene_spec = scene if scene_spec is None else scene_spec
+        self._scene = scene if isinstance(scene, Future) else sharding.replicate(scene, self.mesh)
+
+    @property
+    def scene(self) -> Scene | None:
+        """The scene the frames are drawn on (waits for it while it is still being made)."""
+        if isinstance(self._scene, Future):
+            self._scene = sharding.replicate(self._scene.result(), self.mesh)
+        return self._scene
 
     def set_scene(self, scene: Scene | None) -> None:
         """Render on another scene of the same shapes (a tiled job's next tile: the compiled
         renderer serves it); None drops the current one (its device memory) first."""
-        self.scene = None if scene is None else sharding.replicate(scene, self.mesh)
+        if scene is not None:
+            self.scene_spec = scene
+        self._scene = None if scene is None else sharding.replicate(scene, self.mesh)
 
     def plan(self, spool, n_local: int, n_rows) -> dict:
         """{local flight index: row indices with a frame} for the batch's real flights."""
@@ -117,6 +139,7 @@ class RenderStage:
         looks_f = jax.tree_util.tree_map(lambda v: v[jnp.asarray(local)], looks)
         n = len(rows)
         C = self.chunk
+        scene = self.scene  # here, once: the texture may still be in the making
 
         def dispatch(c0):
             sl = np.minimum(np.arange(c0, c0 + C), n - 1)  # pad the last chunk by repeating a frame
@@ -129,20 +152,35 @@ class RenderStage:
                 ),
                 self.mesh,
             )
-            out = render_frames(self.rcfg, self.scene, self.cam, p, q, lk, k, vmap_frames=self.vmap)
+            out = render_frames(self.rcfg, scene, self.cam, p, q, lk, k, vmap_frames=self.vmap)
             # on its way to the host (pinned) as soon as it is drawn, beside the next chunk's rendering
             return {name: start_host_copy(v) for name, v in out.items() if name == "rgb" or self.rcfg.depth}
 
+        def write(c0, out):
+            rgb = np.asarray(out["rgb"])
+            depth = np.asarray(out["depth"]) if self.rcfg.depth else None
+            for f in range(min(C, n - c0)):
+                self.writer.submit(names[c0 + f], rgb[f])
+                if depth is not None:
+                    self.writer.submit(dnames[c0 + f], depth[f])
+
         starts = list(range(0, n, C))
+        if self.cpu_calls > 1:
+            # On the CPU a device call runs when it is made and one render keeps about 1.4 of 2
+            # cores busy: chunks are rendered side by side on threads, written in order.
+            with ThreadPoolExecutor(self.cpu_calls, thread_name_prefix="rfodg-render") as pool:
+                running = collections.deque()
+                for c0 in starts:
+                    running.append((c0, pool.submit(lambda c0: jax.block_until_ready(dispatch(c0)), c0)))
+                    if len(running) >= self.cpu_calls:
+                        write(running[0][0], running.popleft()[1].result())
+                while running:
+                    write(running[0][0], running.popleft()[1].result())
+            return n
         nxt = dispatch(starts[0])
         for ci, c0 in enumerate(starts):
             cur = nxt
             if ci + 1 < len(starts):
                 nxt = dispatch(starts[ci + 1])  # the device renders on while this chunk is written
-            rgb = np.asarray(cur["rgb"])
-            depth = np.asarray(cur["depth"]) if self.rcfg.depth else None
-            for f in range(min(C, n - c0)):
-                self.writer.submit(names[c0 + f], rgb[f])
-                if depth is not None:
-                    self.writer.submit(dnames[c0 + f], depth[f])
+            write(c0, cur)
         return n

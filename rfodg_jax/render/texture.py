@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -116,6 +117,22 @@ def make_texture(rgb_u8, x_left_m, y_top_m, res_m) -> Texture:
         flat[e0 : e0 + h * w] = lv.reshape(-1, 3)
     f32 = lambda v: jnp.asarray(v, jnp.float32)
     return Texture(jnp.asarray(texels), f32(x_left_m), f32(y_top_m), f32(res_m), tuple(table))
+
+
+def abstract_texture(grid) -> Texture:
+    """The texture of an orthophoto on ``grid`` (a :class:`rfodg_jax.terrain.region.WorldGrid`) without its
+    pixels: the texel array as a ``jax.ShapeDtypeStruct`` (its shape and the level table follow from
+    the grid's; :func:`level_table`), the placement as the values :func:`texture_of` gives. What a
+    renderer is compiled for, or a scene described by, before the orthophoto exists."""
+    table, rows = level_table(grid.ny, grid.nx)
+    f32 = lambda v: jnp.asarray(v, jnp.float32)
+    return Texture(
+        jax.ShapeDtypeStruct((rows, grid.nx, 3), jnp.uint8),
+        f32(grid.x_left_m),
+        f32(grid.y_top_m),
+        f32(grid.res_m),
+        tuple(table),
+    )
 
 
 def texture_of(region) -> Texture:
