@@ -3,7 +3,9 @@
 Which rows carry a frame comes from the camera trigger (:mod:`rfodg_jax.sensors.camera`); rows from
 the physics step a flight crashed on carry none (the camera lies on the ground). Frames are
 rendered in fixed-size chunks (one compiled shape), the next chunk dispatched to the device before
-the current one is copied back and handed to the PNG pool, so device and host work overlap.
+the current one is copied back and handed to the PNG pool, so device and host work overlap. On a
+CPU, where a call runs when it is made and one render leaves part of the cores idle, two chunks are
+rendered at once from host threads and written in order.
 """
 
 from __future__ import annotations
