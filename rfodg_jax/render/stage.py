@@ -94,6 +94,8 @@ class RenderStage:
         # chunks rendered at once from host threads: on the CPU two (1.6x the frames/s of one on
         # 2 cores, the same frames); an accelerator queues its calls and takes them one by one
         self.cpu_calls = min(2, os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+        if isinstance(scene, Future) and scene_spec is None:
+            raise ValueError("a scene still being made needs its scene_spec (the shapes it will have)")
         self.scene_spec = scene if scene_spec is None else scene_spec
         self._scene = scene if isinstance(scene, Future) else sharding.replicate(scene, self.mesh)
 
