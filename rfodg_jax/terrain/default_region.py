@@ -42,7 +42,12 @@ NODATA = -32768
 ORTHO_RES_M = 1.0
 DEM_NAME = "taif_synthetic_srtm1_epsg4326.tif"
 ORTHO_NAME = "taif_synthetic_ortho_world.tif"
-STRIP = 512  # orthophoto rows made and composited at once
+# Orthophoto rows made and composited at once: one row of the GeoTIFF's 256² tiles, so each strip
+# written completes its tiles. A strip's fields are then ≈ 12 MB each. At 512 rows (≈ 24 MB) making
+# the default image alone took 8.2 s of CPU, more than half of it the kernel faulting in and zeroing
+# fresh memory (≈ 3 GB of it); at 256 rows 4.0 s (2-core sandbox, median of 5). The image and the
+# file are bitwise the same at any strip height.
+STRIP = 256
 BACKGROUND_NICE = 4  # how much lower a CPU priority the orthophoto made beside the compiles takes
 
 
