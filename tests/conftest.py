@@ -139,6 +139,27 @@ def sensor_suite(physics_rate_hz=200.0, row_rate_hz=200.0, **overrides):
     return SuiteConfig.from_cfg(sensor_config(**overrides), physics_rate_hz, row_rate_hz)
 
 
+def branches(fn, *args) -> int:
+    """How many real branches (``lax.cond``) the traced ``fn(*args)`` takes, nested ones included;
+    JAX's own per-platform choices (a cond with ``branches_platforms``, settled at lowering) are
+    not counted. On a GPU each real branch copies its predicate to the host and waits for it."""
+    import jax
+
+    def count(jaxpr) -> int:
+        n = 0
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "cond" and not eqn.params.get("branches_platforms"):
+                n += 1
+            for p in eqn.params.values():
+                for sub in p if isinstance(p, (tuple, list)) else (p,):
+                    inner = getattr(sub, "jaxpr", None)
+                    if inner is not None:
+                        n += count(getattr(inner, "jaxpr", inner))
+        return n
+
+    return count(jax.make_jaxpr(fn)(*args).jaxpr)
+
+
 BATCH = 8
 CHUNK = 400
 

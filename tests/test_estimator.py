@@ -4,14 +4,20 @@ covariance says. Statistics over a batch of flights, against the truth the simul
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import BATCH, run_flights, sensor_suite
+from conftest import branches as count_branches
 from scipy.stats import chi2
 
+from rfodg_jax.core.heightfield import make_heightfield
+from rfodg_jax.estimation import ekf, onboard
 from rfodg_jax.estimation.ekf import EstimatorConfig
 from rfodg_jax.flights.placement import PlacementConfig, place_flights
 from rfodg_jax.physics import engines
+from rfodg_jax.sensors import suite
 
 SECONDS = 40.0
 
@@ -98,3 +104,20 @@ def test_estimator_config_from_sensors():
     assert c.accel_sigma_mps2 == 0.02 and c.init_pos_h_sigma_m == 1.0
     gm, w = np.array(c.gps_gm_sigma_m), np.array(c.gps_white_sigma_m)
     np.testing.assert_allclose(gm**2 + w**2, [1.0, 1.0, suite.gps.vertical_sigma_m**2], rtol=1e-6)
+
+
+@pytest.mark.parametrize("imu_rate_hz, branches", [(200.0, 3), (100.0, 4)])
+def test_the_prediction_at_the_physics_rate_takes_no_branch(imu_rate_hz, branches):
+    """On a GPU a branch waits for its predicate on the host: with an IMU sample in every physics
+    step the prediction runs inline, and only the GNSS and baro updates and the covariance at half
+    the IMU rate branch (and the prediction itself when the IMU is slower than the physics)."""
+    sensors = sensor_suite(**{"imu.rate_hz": imu_rate_hz})
+    cfg = EstimatorConfig.from_cfg({"covariance_rate_hz": imu_rate_hz / 2}, sensors)
+    assert cfg.covariance_every == 2
+    hf = make_heightfield(np.zeros((8, 8), np.float32), 0.0, 0.0, 10.0, 10.0)
+    key = jax.random.PRNGKey(0)
+    z3, q = jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0])
+    est = jax.eval_shape(lambda: ekf.init(cfg, key, z3, z3, q, z3))
+    channels = jax.eval_shape(lambda: suite.init(sensors, key).channels)
+    fn = lambda e, ch, i: onboard.step(cfg, sensors, 200.0, hf, e, ch, i)
+    assert count_branches(fn, est, channels, jnp.int32(0)) == branches

@@ -5,13 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import BATCH, run_flights, sensor_config, sensor_suite
+from conftest import branches as count_branches
 
 from rfodg_jax.core.errors import ConfigError
 from rfodg_jax.core.heightfield import height_at, make_heightfield, ray_cast
 from rfodg_jax.flights.parametric import CIRCLE, Parametric, basis_from_normal
 from rfodg_jax.flights.placement import PlacementConfig, place_flights
 from rfodg_jax.physics import rollout
-from rfodg_jax.sensors import barometer, gps, imu, lidar
+from rfodg_jax.sensors import barometer, gps, imu, lidar, suite
 from rfodg_jax.sensors.suite import SuiteConfig
 from rfodg_jax.sensors.truth import Truth
 
@@ -330,3 +331,15 @@ def test_manifest_records_every_sensor():
     info = sensors["camera"]["camera_info"]
     assert info["K"] == [277.19, 0.0, 160.0, 0.0, 277.19, 120.0, 0.0, 0.0, 1.0] and info["width"] == 320
     assert {t["child"] for t in tf} >= {"imu_link", "gps_link", "lidar_link", "camera_link", "camera_optical_frame"}
+
+
+@pytest.mark.parametrize("imu_rate_hz, branches", [(200.0, 3), (100.0, 4)])
+def test_a_sensor_at_the_physics_rate_takes_no_branch(imu_rate_hz, branches):
+    """A branch on a GPU waits for its predicate on the host, so only the sensors slower than the
+    physics (GPS 5 Hz, baro 50 Hz, LiDAR 10 Hz) branch per step; the 200 Hz IMU samples inline."""
+    cfg = sensor_suite(**{"imu.rate_hz": imu_rate_hz})
+    hf = make_heightfield(np.zeros((8, 8), np.float32), 0.0, 0.0, 10.0, 10.0)
+    st = jax.eval_shape(lambda: suite.init(cfg, jax.random.PRNGKey(0)))
+    q, v = jnp.array([0.0, 0.0, 100.0, 1.0, 0.0, 0.0, 0.0]), jnp.zeros(6)
+    fn = lambda st, i: suite.step(cfg, hf, st, i, q, v, q, v, v)
+    assert count_branches(fn, st, jnp.int32(0)) == branches

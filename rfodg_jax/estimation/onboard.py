@@ -5,7 +5,8 @@ it exists. A sample stamped exactly at a step's start is held in that step; one 
 step is held from the next (:mod:`rfodg_jax.sensors.suite`). GNSS fixes arrive ``gps_delay_s``
 later still, rounded to whole physics steps. Every "does a sample arrive in this step" question
 depends only on the step index, so under vmap the updates stay real branches (``lax.cond``): a
-5 Hz GNSS update costs 5 updates a second, not 200.
+5 Hz GNSS update costs 5 updates a second, not 200. The prediction of an IMU at the physics rate
+runs in every step, so it is no branch (on a GPU each branch waits for its predicate on the host).
 
 Per step, after the sensors have sampled it: the updates of whatever arrived (GNSS, barometer,
 LiDAR) at the filter's current time, then the prediction with the IMU sample of this step.
@@ -56,4 +57,9 @@ def step(cfg: ekf.EstimatorConfig, sensors_cfg, physics_rate_hz: float, hf, est:
         has, _, z, valid = arrived("lidar")
         est = jax.lax.cond(has, lambda e: ekf.fuse_lidar(cfg, e, hf, z[0], valid)[0], lambda e: e, est)
     has, k, z, _ = arrived("imu")
+    if clocks["imu"].every_step:
+        # an IMU sample in every step the rollout makes (step_index ≥ 0): the prediction always
+        # runs, so a select instead of a branch (on a GPU a branch waits for its predicate on the host)
+        new = ekf.predict(cfg, est, z, k)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(has, a, b), new, est)
     return jax.lax.cond(has, lambda e: ekf.predict(cfg, e, z, k), lambda e: e, est)

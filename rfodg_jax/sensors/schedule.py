@@ -41,6 +41,12 @@ class Clock:
             )
         return cls(float(rate_hz), ratio.numerator, ratio.denominator)
 
+    @property
+    def every_step(self) -> bool:
+        """Whether the sensor samples at the physics rate: one sample at the start of every step
+        (k = i, α = 0), known when the program is traced, so no branch is needed for it."""
+        return self.n == 1 and self.d == 1
+
     def sample_in_step(self, step_index):
         """(has_sample, k, alpha) for the physics step [t_i, t_{i+1}) — at most one sample per step."""
         i = step_index.astype(jnp.int32)

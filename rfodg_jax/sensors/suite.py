@@ -171,8 +171,13 @@ def step(
             return ch.model, jnp.full(ch.held.shape, jnp.nan, jnp.float32), jnp.array(False), ch.until_k
 
         # The clock is the same for every flight of a batch (the predicate is not batched), so
-        # under vmap this stays a real branch: a 5 Hz GPS costs 5 samples a second, not 200.
-        model, meas, dropped, until_k = jax.lax.cond(has, take, skip)
+        # under vmap this stays a real branch: a 5 Hz GPS costs 5 samples a second, not 200. A
+        # sensor at the physics rate samples in every step, so it takes no branch: on a GPU each
+        # branch waits for its predicate on the host.
+        if clock.every_step:
+            model, meas, dropped, until_k = take()
+        else:
+            model, meas, dropped, until_k = jax.lax.cond(has, take, skip)
         now = has & (alpha == 0.0)
         later = has & (alpha > 0.0)
         value = jnp.where(dropped, jnp.nan, meas)
