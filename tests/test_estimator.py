@@ -4,6 +4,8 @@ covariance says. Statistics over a batch of flights, against the truth the simul
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,7 @@ from conftest import BATCH, run_flights, sensor_suite
 from conftest import branches as count_branches
 from scipy.stats import chi2
 
-from rfodg_jax.core.heightfield import make_heightfield
+from rfodg_jax.core.heightfield import height_at, make_heightfield
 from rfodg_jax.estimation import ekf, onboard
 from rfodg_jax.estimation.ekf import EstimatorConfig
 from rfodg_jax.flights.placement import PlacementConfig, place_flights
@@ -121,3 +123,78 @@ def test_the_prediction_at_the_physics_rate_takes_no_branch(imu_rate_hz, branche
     channels = jax.eval_shape(lambda: suite.init(sensors, key).channels)
     fn = lambda e, ch, i: onboard.step(cfg, sensors, 200.0, hf, e, ch, i)
     assert count_branches(fn, est, channels, jnp.int32(0)) == branches
+
+
+def _random_state(cfg, seed):
+    """A filter state off the origin with a random SPD covariance (float32, as the rollout has)."""
+    rng = np.random.default_rng(seed)
+    q = np.r_[1.0, rng.normal(size=3) * 0.1]  # within a few degrees of level (the LiDAR looks down)
+    st = ekf.init(cfg, jax.random.PRNGKey(seed), rng.normal(size=3) * 50, rng.normal(size=3), q / np.linalg.norm(q), 0)
+    A = rng.normal(size=(ekf.N, ekf.N)) * 0.3
+    P = (A @ A.T + np.diag(rng.uniform(0.05, 1.0, ekf.N))).astype(np.float32)
+    return dataclasses.replace(st, P=jnp.asarray(P), imu_k=jnp.int32(400))
+
+
+def test_transition_zeros_and_ones_are_its_pattern():
+    cfg = EstimatorConfig.from_cfg({}, sensor_suite())
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = rng.normal(size=4)
+        R = np.asarray(ekf.quat_to_rot(jnp.asarray(q / np.linalg.norm(q), jnp.float32)))
+        F = np.asarray(ekf.transition(cfg, R, rng.normal(size=3) * 5, rng.normal(size=3), 0.01))
+        assert np.all(F[ekf.F_PATTERN == 0] == 0.0) and np.all(F[ekf.F_PATTERN == 1] == 1.0)
+        assert np.all(F[ekf.F_PATTERN == 2] != 0.0)  # no entry called "any" is a constant
+
+
+@pytest.mark.parametrize("sensor", ["gps", "baro", "lidar"])
+def test_updates_over_their_support_have_the_full_updates_bits(sensor, monkeypatch):
+    """Each measurement's products over the error states it depends on give the same bits as over
+    all 19 (so its support leaves out no state it depends on), on random states."""
+    cfg = EstimatorConfig.from_cfg({}, sensor_suite())
+    hf = make_heightfield(np.random.default_rng(1).normal(size=(40, 40)).astype(np.float32) * 5, -200, -200, 10, 10)
+
+    def fuse(st):  # each jit below wraps a new lambda, so it traces again with the support then set
+        return {
+            "gps": lambda: ekf.fuse_gps(cfg, st, st.p_w + jnp.array([0.5, -0.3, 0.2]), 1.9, True),
+            "baro": lambda: ekf.fuse_baro(cfg, st, st.p_w[2] + 0.4, True),
+            "lidar": lambda: ekf.fuse_lidar(cfg, st, hf, st.p_w[2] - height_at(hf, st.p_w[0], st.p_w[1]) + 0.3, True),
+        }[sensor]()
+
+    states = [_random_state(cfg, s) for s in range(4)]
+    states = [dataclasses.replace(s, p_w=s.p_w.at[2].set(60.0)) for s in states]  # above the terrain, for the LiDAR
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
+    ours, _ = jax.jit(jax.vmap(lambda s: fuse(s)))(batch)
+    monkeypatch.setattr(ekf, f"{sensor.upper()}_SUPPORT", tuple(range(ekf.N)))
+    full, accepted = jax.jit(jax.vmap(lambda s: fuse(s)))(batch)
+    assert np.all(accepted)  # the update did something
+    assert not np.array_equal(full.P, batch.P)
+    for x, y in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(full)):
+        assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+
+
+def test_gps_update_is_the_joseph_form_in_float64():
+    """Against an independent float64 Kalman update with H written out by hand: ∂/∂δx of
+    p + R Exp(δθ) l + e − v Δt is [I, −Δt I, −R [l]×, 0, 0, 0, I]."""
+    cfg = EstimatorConfig.from_cfg({}, sensor_suite())
+    st = _random_state(cfg, 7)
+    stamp = 1.9
+    z = np.asarray(st.p_w) + [0.5, -0.3, 0.2]
+    new, ok = ekf.fuse_gps(cfg, st, jnp.asarray(z, jnp.float32), stamp, True)
+    assert bool(ok)
+    lag = float(ekf.time_s(cfg, st)) - stamp
+    R = np.asarray(ekf.quat_to_rot(st.q_wxyz), np.float64)
+    lever = np.asarray(cfg.gps_lever_m)
+    H = np.zeros((3, ekf.N))
+    H[:, 0:3] = np.eye(3)
+    H[:, 3:6] = -lag * np.eye(3)
+    H[:, 6:9] = -R @ np.asarray(ekf.skew(jnp.asarray(lever)), np.float64)
+    H[:, 16:19] = np.eye(3)
+    P = np.asarray(st.P, np.float64)
+    r = np.asarray(cfg.gps_white_sigma_m, np.float64) ** 2
+    S = H @ P @ H.T + np.diag(r)
+    K = P @ H.T @ np.linalg.inv(S)
+    IKH = np.eye(ekf.N) - K @ H
+    P1 = IKH @ P @ IKH.T + K @ np.diag(r) @ K.T
+    np.testing.assert_allclose(np.asarray(new.P), P1, rtol=2e-4, atol=2e-6)
+    h0 = np.asarray(st.p_w) + R @ lever + np.asarray(st.gps_error_m) - np.asarray(st.v_w) * lag
+    np.testing.assert_allclose(np.asarray(new.p_w), np.asarray(st.p_w) + (K @ (z - h0))[0:3], rtol=1e-5, atol=1e-4)

@@ -35,6 +35,10 @@ differentiation of the measurement model h at δx = 0; a sample whose normalised
 * optional LiDAR range above the DEM: h = (z_s − DEM(x_s, y_s)) / (−b_z) for the sensor at
   p + R l_lidar with the beam direction b = R R_lidar (0, 0, −1), R = σ_r² + σ_dem².
 
+The products with F and with I − K H run over their structure only (F is the identity plus a few
+3×3 blocks; I − K H the identity but for the columns the measurement depends on, its
+``*_SUPPORT``), with the same bits as dense products (:mod:`rfodg_jax.core.structured`).
+
 After each update the error is injected into the nominal state (p += δp, q ← q ⊗ exp(δθ/2), …);
 the covariance reset for the attitude (I − [δθ/2]×) is second order in δθ and omitted.
 The controller reads p̂, v̂, q̂ and the bias-corrected gyro ω̂ (``controller.feedback: estimate``).
@@ -47,7 +51,9 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from rfodg_jax.core import structured
 from rfodg_jax.core.config import boolean, read_number
 from rfodg_jax.core.constants import GRAVITY_W_MPS2
 from rfodg_jax.core.errors import ConfigError
@@ -76,6 +82,11 @@ P_, V_, TH, BA, BG, BB, EG = (
     slice(16, 19),
 )
 FEEDBACKS = ("estimate", "truth")
+_idx = lambda *slices: tuple(i for sl in slices for i in range(sl.start, sl.stop))
+# the error states each measurement depends on (H is exactly 0 elsewhere; tests check it)
+GPS_SUPPORT = _idx(P_, V_, TH, EG)  # p + R l + e − v Δt
+BARO_SUPPORT = _idx(slice(2, 3), BB)  # p_z + b_b
+LIDAR_SUPPORT = _idx(P_, TH)  # the sensor at p + R l along R b
 
 
 @dataclasses.dataclass(frozen=True)
@@ -292,10 +303,11 @@ def predict(cfg: EstimatorConfig, st: EkfState, imu_meas, k) -> EkfState:
     )
 
 
-def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
-    """P ← F P Fᵀ + Q over dt (the error-state transition linearised at R, a, ω)."""
+def transition(cfg: EstimatorConfig, R, a, w, dt):
+    """F (19, 19): the error-state transition over dt, linearised at R (body→world), the
+    bias-corrected specific force a (m/s², body) and rate ω (rad/s, body); its zeros and ones are
+    :data:`F_PATTERN`'s."""
     phi = math.exp(-dt / cfg.gps_tau_s)
-    dt1 = 1.0 / cfg.imu_rate_hz
     I3 = jnp.eye(3, dtype=jnp.float32)
     F = jnp.eye(N, dtype=jnp.float32)
     F = F.at[P_, V_].set(I3 * dt)
@@ -303,7 +315,14 @@ def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
     F = F.at[V_, BA].set(-R * dt)
     F = F.at[TH, TH].set(so3_exp(-w * dt))
     F = F.at[TH, BG].set(-I3 * dt)
-    F = F.at[EG, EG].set(I3 * phi)
+    return F.at[EG, EG].set(I3 * phi)
+
+
+def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
+    """P ← F P Fᵀ + Q over dt (the error-state transition linearised at R, a, ω)."""
+    phi = math.exp(-dt / cfg.gps_tau_s)
+    dt1 = 1.0 / cfg.imu_rate_hz
+    F = transition(cfg, R, a, w, dt)
     gm, _ = _sigmas(cfg)
     q = jnp.concatenate(
         [
@@ -316,8 +335,27 @@ def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
             (gm * gm * (1.0 - phi * phi)).astype(jnp.float32),
         ]
     )
-    P = matmul(matmul(F, P), F.T) + jnp.diag(q)
+    # F P Fᵀ over F's structure (49 of its 361 entries are neither 0 nor 1): the same bits as the
+    # dense product, 7× fewer multiply-adds
+    FP = structured.matmul_left(F, F_PATTERN, P)
+    P = structured.matmul_right(FP, F.T, F_PATTERN.T) + jnp.diag(q)
     return 0.5 * (P + P.T)
+
+
+def _transition_pattern() -> np.ndarray:
+    """Which entries of :func:`transition`'s F are exactly 0, exactly 1, or anything (static)."""
+    p = structured.identity_but_columns(N, ())
+    diag3 = np.diag(np.full(3, structured.ANY, np.int8))
+    p[P_, V_] = diag3  # I dt
+    p[V_, TH] = structured.ANY  # −R [a]× dt
+    p[V_, BA] = structured.ANY  # −R dt
+    p[TH, TH] = structured.ANY  # Exp(−ω dt)
+    p[TH, BG] = diag3  # −I dt
+    p[EG, EG] = diag3  # φ I
+    return p
+
+
+F_PATTERN = _transition_pattern()
 
 
 def _inject(st: EkfState, dx) -> EkfState:
@@ -340,19 +378,28 @@ def _perturbed(st: EkfState, dx):
     return st.p_w + dx[P_], st.v_w + dx[V_], R, st.baro_offset_m + dx[BB], st.gps_error_m + dx[EG]
 
 
-def update(st: EkfState, z, h_fn, r_var, gate_sigma, valid) -> tuple[EkfState, jnp.ndarray]:
+def update(st: EkfState, z, h_fn, r_var, gate_sigma, valid, support) -> tuple[EkfState, jnp.ndarray]:
     """One Kalman update with measurement z (m,), model h_fn(δx) → (m,), noise variances r_var (m,).
-    Applied only where ``valid`` and every axis passes the gate; returns (state, accepted)."""
+    Applied only where ``valid`` and every axis passes the gate; returns (state, accepted).
+
+    ``support``: the error-state indices h depends on, ascending (static; H = ∂h/∂δx is exactly 0
+    elsewhere). The products run over them only: the same bits as with the dense H, fewer
+    multiply-adds (a barometer update touches 2 of the 19 columns)."""
+    support = tuple(support)
     dx0 = jnp.zeros(N, jnp.float32)
     h0 = h_fn(dx0)
-    H = jax.jacfwd(h_fn)(dx0)  # (m, 19)
+    # H's columns on the support: the tangent of dx is the same basis vector either way
+    Hs = jax.jacfwd(lambda d: h_fn(dx0.at[jnp.asarray(support)].set(d)))(jnp.zeros(len(support), jnp.float32))
     nu = jnp.where(valid, z - h0, 0.0)
-    PHt = matmul(st.P, H.T)
-    S = matmul(H, PHt) + jnp.diag(r_var)
+    PHt = matmul(st.P[:, support], Hs.T)
+    S = matmul(Hs, PHt[support, :]) + jnp.diag(r_var)
     ok = valid & jnp.all(nu * nu <= gate_sigma**2 * jnp.diag(S)) & jnp.all(jnp.isfinite(z))
     K = solve_spd(S, PHt.T).T  # P Hᵀ S⁻¹ (S symmetric positive definite)
-    IKH = jnp.eye(N, dtype=jnp.float32) - matmul(K, H)
-    P = matmul(matmul(IKH, st.P), IKH.T) + matmul(K * r_var, K.T)
+    # I − K H: the identity but for the support's columns
+    IKH = jnp.eye(N, dtype=jnp.float32).at[:, support].add(-matmul(K, Hs))
+    pattern = structured.identity_but_columns(N, support)
+    IKHP = structured.matmul_left(IKH, pattern, st.P)
+    P = structured.matmul_right(IKHP, IKH.T, pattern.T) + matmul(K * r_var, K.T)
     new = _inject(dataclasses.replace(st, P=0.5 * (P + P.T)), matmul(K, jnp.where(ok, nu, 0.0)))
     out = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, st)
     return out, ok
@@ -368,7 +415,7 @@ def fuse_gps(cfg: EstimatorConfig, st: EkfState, z_w, stamp_s, valid):
         return p + matmul(R, lever) + e - v * lag
 
     _, white = _sigmas(cfg)
-    return update(st, jnp.where(valid, z_w, 0.0), h, white * white, cfg.gps_gate_sigma, valid)
+    return update(st, jnp.where(valid, z_w, 0.0), h, white * white, cfg.gps_gate_sigma, valid, GPS_SUPPORT)
 
 
 def fuse_baro(cfg: EstimatorConfig, st: EkfState, alt_m, valid):
@@ -379,7 +426,8 @@ def fuse_baro(cfg: EstimatorConfig, st: EkfState, alt_m, valid):
         return p[2:3] + b
 
     z = jnp.where(valid, alt_m, 0.0)[None]
-    return update(st, z, h, jnp.array([cfg.baro_sigma_m**2], jnp.float32), cfg.baro_gate_sigma, valid)
+    r = jnp.array([cfg.baro_sigma_m**2], jnp.float32)
+    return update(st, z, h, r, cfg.baro_gate_sigma, valid, BARO_SUPPORT)
 
 
 def fuse_lidar(cfg: EstimatorConfig, st: EkfState, hf: Heightfield, range_m, valid):
@@ -395,7 +443,7 @@ def fuse_lidar(cfg: EstimatorConfig, st: EkfState, hf: Heightfield, range_m, val
 
     valid = valid & (range_m >= cfg.lidar_min_m) & (range_m <= cfg.lidar_max_m)
     r = jnp.array([cfg.lidar_sigma_m**2 + cfg.lidar_terrain_sigma_m**2], jnp.float32)
-    return update(st, jnp.where(valid, range_m, 0.0)[None], h, r, cfg.lidar_gate_sigma, valid)
+    return update(st, jnp.where(valid, range_m, 0.0)[None], h, r, cfg.lidar_gate_sigma, valid, LIDAR_SUPPORT)
 
 
 def pos_std_m(st: EkfState):
