@@ -19,6 +19,7 @@ diagonal, in the same order) are computed together as one block, so the program 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -57,7 +58,8 @@ def matmul_left(a, pattern: np.ndarray, b):
                 coef = a[i0:i1, k]
             else:  # row i uses column i + k
                 rows_b = b[i0 + k : i1 + k]
-                coef = jnp.diagonal(a[i0:i1, i0 + k : i1 + k])
+                # static slices, not jnp.diagonal's gather (cheaper to compile and to fuse)
+                coef = jnp.stack([a[i, i + k] for i in range(i0, i1)])
             term = rows_b if kind == ONE else coef[:, None] * rows_b
             acc = term if acc is None else acc + term
         blocks.append(jnp.zeros((i1 - i0, b.shape[1]), b.dtype) if acc is None else acc)
@@ -68,6 +70,36 @@ def matmul_right(a, b, pattern: np.ndarray):
     """a @ b for a (n, k) and b (k, m) whose entries follow ``pattern`` (k, m): (bᵀ aᵀ)ᵀ, whose
     entries are the same products (x·y = y·x exactly) summed in the same order."""
     return matmul_left(b.T, pattern.T, a.T).T
+
+
+def _runs(idx) -> list[tuple[int, int]]:
+    """[start, stop) of each run of consecutive indices in the ascending ``idx``."""
+    runs = []
+    for i in idx:
+        if runs and runs[-1][1] == i:
+            runs[-1] = (runs[-1][0], i + 1)
+        else:
+            runs.append((i, i + 1))
+    return runs
+
+
+def take(a, idx, axis: int = 0):
+    """``a`` at the static ascending indices ``idx`` along ``axis``, as slices (no gather)."""
+    return jnp.concatenate([jax.lax.slice_in_dim(a, i, j, axis=axis) for i, j in _runs(idx)], axis=axis)
+
+
+def embed(values, idx, n: int):
+    """A length-``n`` vector holding ``values`` at the static ascending indices ``idx`` and 0
+    elsewhere, by concatenation (no scatter)."""
+    parts, at, v = [], 0, 0
+    for i, j in _runs(idx):
+        if i > at:
+            parts.append(jnp.zeros(i - at, values.dtype))
+        parts.append(values[v : v + j - i])
+        at, v = j, v + j - i
+    if at < n:
+        parts.append(jnp.zeros(n - at, values.dtype))
+    return jnp.concatenate(parts)
 
 
 def identity_but_columns(n: int, columns) -> np.ndarray:
