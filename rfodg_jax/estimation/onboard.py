@@ -58,8 +58,8 @@ def step(cfg: ekf.EstimatorConfig, sensors_cfg, physics_rate_hz: float, hf, est:
         est = jax.lax.cond(has, lambda e: ekf.fuse_lidar(cfg, e, hf, z[0], valid)[0], lambda e: e, est)
     has, k, z, _ = arrived("imu")
     if clocks["imu"].every_step:
-        # an IMU sample in every step the rollout makes (step_index ≥ 0): the prediction always
-        # runs, so a select instead of a branch (on a GPU a branch waits for its predicate on the host)
-        new = ekf.predict(cfg, est, z, k)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(has, a, b), new, est)
+        # an IMU sample in every step (the rollout's steps are ≥ 0): the prediction always runs, so
+        # no branch (on a GPU a branch waits for its predicate on the host) and no select either
+        # (one more pass over every flight's covariance a step)
+        return ekf.predict(cfg, est, z, k)
     return jax.lax.cond(has, lambda e: ekf.predict(cfg, e, z, k), lambda e: e, est)
