@@ -335,8 +335,8 @@ def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
             (gm * gm * (1.0 - phi * phi)).astype(jnp.float32),
         ]
     )
-    # F P Fᵀ over F's structure (49 of its 361 entries are neither 0 nor 1): the same bits as the
-    # dense product, 7× fewer multiply-adds
+    # F P Fᵀ over F's structure (49 of its 361 entries are not 0, 13 of those exactly 1): the same
+    # bits as the dense product, 7× fewer multiply-adds
     FP = structured.matmul_left(F, F_PATTERN, P)
     P = structured.matmul_right(FP, F.T, F_PATTERN.T) + jnp.diag(q)
     return 0.5 * (P + P.T)
