@@ -69,7 +69,12 @@ def test_batched_products_have_the_dense_products_bits():
 
 
 def test_rows_are_grouped_into_blocks():
-    """F's shape of pattern: 5 blocks of rows (diagonal offsets and shared columns), 15 terms."""
+    """F's shapes plus an empty row: runs of rows with diagonal offsets or shared columns, the
+    identity rows split by the empty one (the filter's own F makes 5 blocks)."""
+    from rfodg_jax.estimation.ekf import F_PATTERN
+
+    assert len(structured._groups(F_PATTERN)) == 5
+    assert sum(len(t) for _, _, t in structured._groups(F_PATTERN)) == 15
     runs = structured._groups(_block_diagonal())
     assert [(i0, i1) for i0, i1, _ in runs] == [(0, 3), (3, 6), (6, 9), (9, 12), (12, 13), (13, 16), (16, 19)]
     assert runs[0][2] == [(ONE, "diag", 0), (ANY, "diag", 3)]
