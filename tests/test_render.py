@@ -628,3 +628,27 @@ def test_frames_rendered_in_many_chunks_side_by_side_are_the_same_files(rendered
     assert sorted(p.relative_to(out) for p in (out / "data_recordings").rglob("*.png")) == pngs
     for p in pngs:
         assert (out / p).read_bytes() == (rendered / p).read_bytes(), p
+
+
+def test_the_height_pyramids_are_the_lowest_and_highest_node_in_each_window():
+    """Level k of the scene's min / max pyramids holds, at each node, the lowest / highest node within
+    2^k cells (Chebyshev distance, the grid's edges clamped), less / plus 0.01 m; the last level
+    holds the whole grid's range. Against a direct window scan on an odd-sized grid."""
+    rng = np.random.default_rng(3)
+    z = (rng.random((37, 53)) * 300.0 + 700.0).astype(np.float32)
+    scene = rm.make_scene(make_heightfield(z, 0.0, 0.0, 10.0, 10.0), None)
+    lo, hi = np.asarray(scene.z_lo_pyr), np.asarray(scene.z_hi_pyr)
+    ny, nx = z.shape
+    radii = [2**k for k in range(int(np.ceil(np.log2(max(ny, nx)))) + 1)]
+    assert lo.shape == hi.shape == (len(radii) + 1, ny, nx)
+    for k, r in enumerate(radii):
+        want_lo = np.empty_like(z)
+        want_hi = np.empty_like(z)
+        for i in range(ny):
+            for j in range(nx):
+                w = z[max(i - r, 0) : i + r + 1, max(j - r, 0) : j + r + 1]
+                want_lo[i, j], want_hi[i, j] = w.min(), w.max()
+        np.testing.assert_array_equal(lo[k], want_lo - 0.01, err_msg=f"level {k}")
+        np.testing.assert_array_equal(hi[k], want_hi + 0.01, err_msg=f"level {k}")
+    np.testing.assert_array_equal(lo[-1], np.full_like(z, z.min()) - 0.01)
+    np.testing.assert_array_equal(hi[-1], np.full_like(z, z.max()) + 0.01)

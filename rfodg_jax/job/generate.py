@@ -118,7 +118,9 @@ def generate(cfg: DictConfig, sweep: dict | None = None) -> Path:
             # Seconds spent per stage (simulate and the writer stages overlap: batch k is written while
             # k+1 simulates), for the summary: where a job's time goes, to size a cluster job by.
             stage_s = {"setup": 0.0, "simulate": 0.0, "render": 0.0, "frames_wait": 0.0, "shards_wait": 0.0}
-            runner = BatchRunner(s, job, manifest, flight_keys, looks, done, stage_s)
+            # the scene made for the renderer's compile is the runner's (the same heights and texture grid)
+            scene_spec = None if render_ahead is None else render_ahead.scene
+            runner = BatchRunner(s, job, manifest, flight_keys, looks, done, stage_s, scene_spec=scene_spec)
             if simulating and runner.render_stage is not None and not _same_render(render_ahead, runner.render_stage):
                 ahead.start("render_frames", _compile_renderer, runner.render_stage, runner.looks)
             ahead.wait()

@@ -42,9 +42,13 @@ log = logging.getLogger("rfodg_jax")
 
 class BatchRunner:
     """Runs the job's batches into ``s.out_dir``, skipping the shards in ``done`` (a resumed run);
-    ``manifest`` is updated in place and written as the journal after every batch."""
+    ``manifest`` is updated in place and written as the journal after every batch. ``scene_spec``:
+    the whole region's renderer scene with its texture abstract (:func:`rfodg_jax.render.raymarch.make_scene`
+    on ``job.hf``), where the caller has made it already, so its height pyramids are not made twice."""
 
-    def __init__(self, s: Settings, job: JobPlan, manifest: dict, flight_keys, looks, done: dict, stage_s: dict):
+    def __init__(
+        self, s: Settings, job: JobPlan, manifest: dict, flight_keys, looks, done: dict, stage_s: dict, scene_spec=None
+    ):
         self.s, self.job, self.manifest, self.done = s, job, manifest, done
         self.flight_keys, self.looks, self.stage_s = flight_keys, looks, stage_s
         # each flight's camera mount error (the draw init_flight makes), applied to its frames
@@ -76,7 +80,9 @@ class BatchRunner:
             if s.rendering:
                 # The texture (the orthophoto's mip pyramid: 1-3 s of a 2-core CPU) is made on a
                 # thread: the first frame needs it only once the first batch has flown.
-                spec = raymarch.make_scene(job.hf, texture.abstract_texture(job.region.ortho_grid))
+                spec = scene_spec
+                if spec is None:
+                    spec = raymarch.make_scene(job.hf, texture.abstract_texture(job.region.ortho_grid))
                 self.texture_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rfodg-texture")
                 scene = self.texture_pool.submit(lambda: dataclasses.replace(spec, tex=texture.texture_of(job.region)))
                 self._start_rendering(scene, spec)

@@ -185,7 +185,7 @@ def _dilate(z: np.ndarray, r: int, op) -> np.ndarray:
         pad = np.pad(out, [(r, r) if a == axis else (0, 0) for a in (0, 1)], mode="edge")
         acc = out.copy()
         for sh in range(0, 2 * r + 1, max(1, r)):  # r is a power of two: three shifts cover the window
-            acc = op(acc, np.take(pad, np.arange(sh, sh + n), axis=axis))
+            op(acc, pad[sh : sh + n] if axis == 0 else pad[:, sh : sh + n], out=acc)  # a view, no gather
         out = acc
     return out
 
