@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import rasterio
-from conftest import FRAMES, REPO, TINY, cfg, hills, write_tif
+from conftest import REPO, TINY, cfg, hills, write_tif
 
 from rfodg_jax.core.errors import ConfigError, OutputError, PlacementError, TerrainError
 from rfodg_jax.dataset.columns import PAPER_COLUMNS
@@ -154,23 +154,6 @@ def test_same_seed_reproduces_identical_shards(dataset, tmp_path):
     other = tmp_path / "seed1"
     generate(cfg(*TINY, "seed=1", f"output.dir={other}"))
     assert set(shard_hashes(other).values()).isdisjoint(shard_hashes(dataset).values())
-
-
-def test_the_set_up_makes_the_renderers_scene_once_and_the_frames_are_the_same(rendered, tmp_path, monkeypatch):
-    """The scene made to compile the renderer during the set-up is the one the job renders with: its
-    height pyramids are made once a job, not twice, and the frames are the session's, byte for byte."""
-    from rfodg_jax.render import raymarch
-
-    made = []
-    make_scene = raymarch.make_scene
-    monkeypatch.setattr(raymarch, "make_scene", lambda hf, tex: made.append(tex) or make_scene(hf, tex))
-    out = tmp_path / "again"
-    generate(cfg(*FRAMES, f"output.dir={out}"))
-    assert len(made) == 1
-    pngs = sorted(p.relative_to(rendered) for p in rendered.rglob("*.png"))
-    assert pngs and pngs == sorted(p.relative_to(out) for p in out.rglob("*.png"))
-    for name in pngs:
-        assert (out / name).read_bytes() == (rendered / name).read_bytes(), name
 
 
 def test_rerun_resumes_and_refuses_a_different_dataset(dataset, tmp_path):

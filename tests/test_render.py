@@ -609,22 +609,26 @@ def test_soa_frames_are_the_unrolled_frames_on_the_default_region(default_scene)
 def test_frames_rendered_in_many_chunks_side_by_side_are_the_same_files(rendered, tmp_path, monkeypatch):
     """The job renders a batch's frames in chunks of render.batch_frames, on the CPU several chunks
     at once from host threads (stage.RenderStage.cpu_calls): in chunks of two frames, many calls
-    side by side, every frame and depth PNG is the one-call job's, byte for byte, under its name."""
+    side by side, every frame and depth PNG is the one-call job's, byte for byte, under its name.
+    The scene made to compile the renderer during the set-up is the one the job renders with: its
+    height pyramids are made once a job, not again by the runner."""
     from rfodg_jax.job.generate import generate
     from rfodg_jax.render import stage
 
     out = tmp_path / "chunks"
-    calls = []
-    real = stage.render_frames
+    calls, scenes = [], []
+    real, make_scene = stage.render_frames, rm.make_scene
 
     def counted(*a, **k):
         calls.append(a[3].shape[0])
         return real(*a, **k)
 
     monkeypatch.setattr(stage, "render_frames", counted)
+    monkeypatch.setattr(rm, "make_scene", lambda hf, tex: scenes.append(tex) or make_scene(hf, tex))
     generate(cfg(*FRAMES, "render.batch_frames=2", f"output.dir={out}"))
     pngs = sorted(p.relative_to(rendered) for p in (rendered / "data_recordings").rglob("*.png"))
     assert len(pngs) > 8 and set(calls) == {2} and len(calls) >= len(pngs) // 4  # frames and depths: many calls
+    assert len(scenes) == 1
     assert sorted(p.relative_to(out) for p in (out / "data_recordings").rglob("*.png")) == pngs
     for p in pngs:
         assert (out / p).read_bytes() == (rendered / p).read_bytes(), p
