@@ -269,6 +269,11 @@ def time_s(cfg: EstimatorConfig, st: EkfState):
     return (st.imu_k + 1).astype(jnp.float32) / cfg.imu_rate_hz
 
 
+def gps_decay(cfg: EstimatorConfig, dt: float) -> float:
+    """φ = exp(−dt/τ): how much of the GNSS error (first-order Gauss–Markov) is left after dt s."""
+    return math.exp(-dt / cfg.gps_tau_s)
+
+
 def predict(cfg: EstimatorConfig, st: EkfState, imu_meas, k) -> EkfState:
     """Propagate over one IMU interval with sample ``k`` (6,) = accel, gyro in the IMU frame; a
     dropped (NaN) sample is replaced by the last good one, as a flight controller holds its input."""
@@ -281,7 +286,7 @@ def predict(cfg: EstimatorConfig, st: EkfState, imu_meas, k) -> EkfState:
     w = matmul(Rm, meas[3:6]) - st.gyro_bias
     R = quat_to_rot(st.q_wxyz)
     acc_w = matmul(R, a) + jnp.asarray(GRAVITY_W_MPS2, jnp.float32)
-    phi1 = math.exp(-dt / cfg.gps_tau_s)
+    phi1 = gps_decay(cfg, dt)
     new = dataclasses.replace(
         st,
         p_w=st.p_w + st.v_w * dt + 0.5 * acc_w * dt * dt,
@@ -307,7 +312,7 @@ def transition(cfg: EstimatorConfig, R, a, w, dt):
     """F (19, 19): the error-state transition over dt, linearised at R (body→world), the
     bias-corrected specific force a (m/s², body) and rate ω (rad/s, body); its zeros and ones are
     :data:`F_PATTERN`'s."""
-    phi = math.exp(-dt / cfg.gps_tau_s)
+    phi = gps_decay(cfg, dt)
     I3 = jnp.eye(3, dtype=jnp.float32)
     F = jnp.eye(N, dtype=jnp.float32)
     F = F.at[P_, V_].set(I3 * dt)
@@ -320,7 +325,7 @@ def transition(cfg: EstimatorConfig, R, a, w, dt):
 
 def _propagate(cfg: EstimatorConfig, P, R, a, w, dt):
     """P ← F P Fᵀ + Q over dt (the error-state transition linearised at R, a, ω)."""
-    phi = math.exp(-dt / cfg.gps_tau_s)
+    phi = gps_decay(cfg, dt)
     dt1 = 1.0 / cfg.imu_rate_hz
     F = transition(cfg, R, a, w, dt)
     gm, _ = _sigmas(cfg)
