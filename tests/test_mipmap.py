@@ -25,12 +25,14 @@ CFGS = {f: rm.RenderConfig.from_cfg(schema.default("render", texture_filter=f)) 
 GROUND_M, TEX_W, TEX_H, X_LEFT, Y_TOP = 500.0, 2000, 1800, -1000.0, 900.0
 
 
-def render(cfg, scene, cam, p, q):
+def render(cfg, scene, cam, p, q, vmap_frames=1):
+    """Frames one at a time (the CPU's default: a frame whose pixels are all magnified takes the
+    bilinear lookup), or ``vmap_frames`` side by side (every pixel takes both mip levels' lookups)."""
     p, q = jnp.asarray(np.atleast_2d(p), jnp.float32), jnp.asarray(np.atleast_2d(q), jnp.float32)
     n = p.shape[0]
     looks = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n,)), app.to_internal({}))
     keys = jax.random.split(jax.random.PRNGKey(0), n)
-    return np.asarray(rm.render_frames(cfg, scene, cam, p, q, looks, keys)["rgb"])
+    return np.asarray(rm.render_frames(cfg, scene, cam, p, q, looks, keys, vmap_frames=vmap_frames)["rgb"])
 
 
 def texel_centres():
@@ -327,6 +329,29 @@ def test_frames_from_75_m_are_the_bilinear_frames_bit_for_bit(default_region):
     z = np.asarray(height_at(scene.hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + 75.0
     p = np.c_[x, y, z]
     q = np.stack([rpy_to_quat_wxyz(r, pt, a) for r, pt, a in zip(*rng.normal(0, 0.05, (2, n)), rng.uniform(0, 6.3, n))])
-    a, b = (render(CFGS[f], scene, cam, p, q) for f in ("bilinear", "trilinear"))
+    a = render(CFGS["bilinear"], scene, cam, p, q)
+    b = render(CFGS["trilinear"], scene, cam, p, q, vmap_frames=n)  # side by side: both levels looked up
     assert a.std() > 10  # real orthophoto frames, not sky
     assert np.array_equal(a, b)
+
+
+def test_a_frame_alone_is_the_frame_rendered_beside_others_magnified_or_not(cam):
+    """A frame rendered alone looks its pixels up in one mip level where none of its footprints
+    exceeds a texel (render_frame's branch), in two otherwise; side by side, every pixel takes two.
+    Over a random texture, nadir frames from 75 m (every pixel magnified), 45° oblique from 400 m
+    (magnified at the bottom, minified at the top) and nadir from 1,500 m (all minified) are the
+    same alone as side by side, bit for bit, and only the first is the bilinear frame."""
+    rng = np.random.default_rng(3)
+    scene = flat_scene(rng.integers(0, 256, (TEX_H, TEX_W)).astype(float))
+    p = np.array([[0.0, 0.0, GROUND_M + 75.0], [-700.0, 30.0, GROUND_M + 400.0], [0.0, 0.0, GROUND_M + 1500.05]])
+    q = np.stack([[1.0, 0.0, 0.0, 0.0]] + [rpy_to_quat_wxyz(0.0, s * np.pi / 4, 0.0) for s in (-1, 1)])
+    looks_x = [pose_w(cam, p[1], q[i])[1][0, 2] for i in (1, 2)]  # the oblique pose that looks toward +x
+    q = q[[0, 1 if looks_x[0] > 0 else 2, 0]]
+    alone = render(CFGS["trilinear"], scene, cam, p, q)
+    beside = render(CFGS["trilinear"], scene, cam, p, q, vmap_frames=3)
+    point = render(CFGS["bilinear"], scene, cam, p, q)
+    assert alone.std() > 10
+    assert np.array_equal(alone, beside)
+    assert np.array_equal(alone[0], point[0])
+    for f in (1, 2):
+        assert (alone[f] != point[f]).mean() > 0.1, f

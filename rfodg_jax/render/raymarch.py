@@ -322,9 +322,14 @@ def misaligned_poses(cam: Camera, p_w_m, q_wxyz, rotvec_b):
     )
 
 
-def render_frame(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, look: app.Appearance, key):
+def render_frame(
+    cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, look: app.Appearance, key, alone: bool = False
+):
     """One frame from the vehicle pose (base_link position p_w_m, quaternion w x y z body→world).
 
+    ``alone`` (static): the frame is rendered by itself, not vmapped beside others, so a branch on
+    the frame's values is taken, not computed both ways (``jax.lax.cond`` under ``vmap`` becomes a
+    select of both). The frame is the same either way.
     Returns (rgb (H, W, 3) uint8, depth_m (H, W) float32, NaN where no hit)."""
     o, R_wo = camera_pose_w(cam, jnp.asarray(p_w_m, jnp.float32), jnp.asarray(q_wxyz, jnp.float32))
     if march_form(cfg) == "soa":  # the structure-of-arrays renderer (render/soa.py): the same frame
@@ -345,7 +350,17 @@ def render_frame(cfg: RenderConfig, scene: Scene, cam: Camera, p_w_m, q_wxyz, lo
         du, dv = pixel_steps_opt(cam.rays_opt)
         slope = surface_slope(scene.hf, p[:, 0], p[:, 1])
         lod = footprint_lod(d, jnp.where(ok, t, 0.0), slope, du, dv, R_wo, scene.tex.res_m)
-        rgb = jax.vmap(lambda q, lv: sample_rgb_trilinear(scene.tex, q[0], q[1], lv))(p, lod)
+
+        def trilinear():
+            return jax.vmap(lambda q, lv: sample_rgb_trilinear(scene.tex, q[0], q[1], lv))(p, lod)
+
+        def bilinear():
+            return jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
+
+        # Where no pixel's footprint exceeds one orthophoto pixel (lod ≤ 0: most frames at the
+        # default heights), the trilinear colour is the bilinear one bit for bit: a frame rendered
+        # alone then takes one lookup a pixel, not two (a fifth less CPU time on the default job).
+        rgb = jax.lax.cond(jnp.any(lod > 0), trilinear, bilinear) if alone else trilinear()
     else:
         rgb = jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
     if a.season:
@@ -380,14 +395,18 @@ def render_frames(
     2-core CPU one frame at a time is 4× faster than 64 at once).
     Returns {"rgb": (F, H, W, 3) uint8[, "depth": (F, H, W) uint16 counts of depth_scale_m]}."""
 
+    batch = min(vmap_frames, p_w_m.shape[0])
+
     def one(args):
-        rgb, depth = render_frame(cfg, scene, cam, *args)
+        rgb, depth = render_frame(cfg, scene, cam, *args, alone=batch == 1)
         out = {"rgb": rgb}
         if cfg.depth:
             out["depth"] = depth_counts(cfg, depth)
         return out
 
-    return jax.lax.map(one, (p_w_m, q_wxyz, looks, keys), batch_size=min(vmap_frames, p_w_m.shape[0]))
+    # One at a time: a plain scan over frames (lax.map's batch_size=1 would vmap each frame over
+    # an axis of one, and a branch on its values would then be computed both ways).
+    return jax.lax.map(one, (p_w_m, q_wxyz, looks, keys), batch_size=None if batch == 1 else batch)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
