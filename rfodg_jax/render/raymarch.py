@@ -346,6 +346,10 @@ def render_frame(
     t, ok = jax.vmap(one_ray)(d)
     p = o + jnp.where(ok, t, 0.0)[:, None] * d
     a = cfg.appearance
+
+    def bilinear():
+        return jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
+
     if cfg.texture_filter == "trilinear":
         du, dv = pixel_steps_opt(cam.rays_opt)
         slope = surface_slope(scene.hf, p[:, 0], p[:, 1])
@@ -354,15 +358,12 @@ def render_frame(
         def trilinear():
             return jax.vmap(lambda q, lv: sample_rgb_trilinear(scene.tex, q[0], q[1], lv))(p, lod)
 
-        def bilinear():
-            return jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
-
         # Where no pixel's footprint exceeds one orthophoto pixel (lod ≤ 0: most frames at the
         # default heights), the trilinear colour is the bilinear one bit for bit: a frame rendered
         # alone then takes one lookup a pixel, not two (a fifth less CPU time on the default job).
         rgb = jax.lax.cond(jnp.any(lod > 0), trilinear, bilinear) if alone else trilinear()
     else:
-        rgb = jax.vmap(lambda q: sample_rgb(scene.tex, q[0], q[1]))(p)
+        rgb = bilinear()
     if a.season:
         rgb = app.season_shift(look, rgb)
     if a.sun:
