@@ -171,6 +171,25 @@ def test_default_region_is_deterministic():
     assert a.shape == (160, 240, 3)
 
 
+def test_orthophoto_strips_staged_in_reused_aligned_buffers_are_the_same_image(monkeypatch):
+    """The strips' fields reach XLA through per-thread 64-byte-aligned buffers, reused strip after
+    strip (so XLA need not copy them into fresh memory): a staged array is aligned, equal to its
+    source and, for the next strip, the same buffer; the image over several strips on the worker
+    threads is the image made without staging."""
+    src = np.random.default_rng(0).random((256, 333), dtype=np.float32)
+    a = default_region._staged("test-slot", src)
+    assert a.ctypes.data % 64 == 0 and a.dtype == src.dtype
+    np.testing.assert_array_equal(a, src)
+    b = default_region._staged("test-slot", src[::-1].copy())
+    assert b.ctypes.data == a.ctypes.data  # the same buffer, refilled
+    np.testing.assert_array_equal(b, src[::-1])
+    dem = default_region.synthetic_dem()[:80, :60].astype(np.float32)  # 640 rows at ×8: three strips
+    staged = default_region.synthetic_ortho(dem, 28.8, 8)
+    monkeypatch.setattr(default_region, "_staged", lambda slot, x: x)
+    np.testing.assert_array_equal(staged, default_region.synthetic_ortho(dem, 28.8, 8))
+    assert staged.shape == (640, 480, 3) and staged.std() > 5
+
+
 @pytest.mark.parametrize("interpolation", ["linear", "cubic"])
 @pytest.mark.parametrize("factor", [7, 10, 23])
 def test_orthophoto_resized_rows_are_the_whole_images_rows(factor, interpolation):

@@ -455,9 +455,9 @@ def synthetic_ortho(dem_m: np.ndarray, dem_res_m: float, factor: int, rows_done=
         # the last strip is padded (zeros) so one compiled kernel serves all
         pad = lambda a: a if len(a) == STRIP else np.pad(a, [(0, STRIP - len(a))] + [(0, 0)] * (a.ndim - 1))
         out = _composite(
-            {k: pad(v.rows(r0, r1)) for k, v in fields.items()},
-            [pad(b.rows(r0, r1)) for b in blobs],
-            pad(_byte_rows(301, W, r0, r1)),
+            {k: _staged(k, pad(v.rows(r0, r1))) for k, v in fields.items()},
+            [_staged(i, pad(b.rows(r0, r1))) for i, b in enumerate(blobs)],
+            _staged("grain", pad(_byte_rows(301, W, r0, r1))),
             tints,
             vegetation,
         )
@@ -470,6 +470,23 @@ def synthetic_ortho(dem_m: np.ndarray, dem_res_m: float, factor: int, rows_done=
         return strip[r0 - a : r1 - a]
 
     return _strips_in_order(H, W, strip_rows, rows_done)
+
+
+_THREAD = threading.local()
+
+
+def _staged(slot, a: np.ndarray) -> np.ndarray:
+    """``a`` copied into the calling thread's 64-byte-aligned buffer for ``slot``, reused strip
+    after strip: XLA on the CPU takes an aligned host array as it is, while it copies an unaligned
+    one (NumPy's large arrays sit 16 bytes off) into fresh memory, page by page zeroed by the kernel."""
+    bufs = _THREAD.__dict__.setdefault("staging", {})
+    b = bufs.get(slot)
+    if b is None or b.shape != a.shape or b.dtype != a.dtype:
+        raw = np.empty(a.nbytes + 64, np.uint8)
+        off = -raw.ctypes.data % 64
+        b = bufs[slot] = raw[off : off + a.nbytes].view(a.dtype).reshape(a.shape)
+    np.copyto(b, a)
+    return b
 
 
 def _strips_in_order(H: int, W: int, strip_rows, rows_done=None) -> np.ndarray:
