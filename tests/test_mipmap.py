@@ -212,6 +212,28 @@ def test_bilinear_lookup_is_the_pre_pyramid_code():
     np.testing.assert_array_equal(a, c)  # magnification: the trilinear lookup is the bilinear one
 
 
+def test_host_buffers_for_the_device_start_on_64_byte_boundaries():
+    """transfer.aligned_empty (the texture's texels, the scene's pyramids, the orthophoto's strips):
+    the shape and dtype asked, writable, its data on a 64-byte boundary (XLA on the CPU then takes
+    it without a copy), for sizes that leave NumPy's own arrays off one."""
+    from rfodg_jax.core import transfer
+
+    offsets = set()
+    for shape, dtype in [
+        ((6154, 11606, 3), np.uint8),
+        ((13, 658, 1658), np.float32),
+        ((7,), np.float64),
+        ((5, 3), np.int32),
+    ]:
+        a = transfer.aligned_empty(shape, dtype)
+        assert a.shape == shape and a.dtype == dtype and a.flags.c_contiguous and a.flags.writeable
+        assert a.ctypes.data % 64 == 0, (shape, a.ctypes.data % 64)
+        a[...] = 1
+        assert (a == 1).all()
+        offsets.add(np.empty(shape, dtype).ctypes.data % 64)
+    assert offsets != {0}  # plain NumPy arrays of these sizes are not all aligned: the helper is needed
+
+
 def test_texture_filter_config():
     assert rm.RenderConfig().texture_filter == "trilinear"
     assert rm.RenderConfig.from_cfg(schema.default("render")).texture_filter == "trilinear"

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfodg_jax.core import prng
+from rfodg_jax.core import prng, transfer
 from rfodg_jax.core.config import boolean, choice, finite_float, finite_vector, integer
 from rfodg_jax.core.heightfield import Heightfield, height_at, ray_cast, slab_limits
 from rfodg_jax.core.math3d import quat_from_rotvec, quat_mul, quat_to_rot
@@ -200,14 +200,15 @@ def make_scene(hf: Heightfield, tex: Texture) -> Scene:
         r *= 2
     lo.append(np.full_like(z, z.min()))
     hi.append(np.full_like(z, z.max()))
+
+    def stacked(levels, slack):  # in an aligned array, which the CPU backend takes without a copy
+        out = transfer.aligned_empty((len(levels), *z.shape), np.float32)
+        for k, level in enumerate(levels):
+            np.add(level, np.float32(slack), out=out[k])
+        return jnp.asarray(out)
+
     # A hair of slack so a ray grazing a highest node still starts above the surface.
-    return Scene(
-        hf,
-        tex,
-        jnp.asarray(np.stack(lo) - 0.01),
-        jnp.asarray(np.stack(hi) + 0.01),
-        jnp.asarray(hf.bounds_m(), jnp.float32),
-    )
+    return Scene(hf, tex, stacked(lo, -0.01), stacked(hi, 0.01), jnp.asarray(hf.bounds_m(), jnp.float32))
 
 
 def local_limits(cfg: RenderConfig, scene: Scene, o, d):

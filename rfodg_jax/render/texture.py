@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rfodg_jax.core import transfer
 from rfodg_jax.core.pytree import pytree_dataclass
 
 # Texel arrays smaller than this are gathered by one int32 flat index, larger ones by (row, column).
@@ -108,7 +109,7 @@ def make_texture(rgb_u8, x_left_m, y_top_m, res_m) -> Texture:
     pyr = mip_levels(rgb)
     table, row = level_table(H, W)
     assert [(h, w) for _, h, w in table] == [lv.shape[:2] for lv in pyr]
-    texels = np.empty((row, W, 3), np.uint8)
+    texels = transfer.aligned_empty((row, W, 3), np.uint8)  # on the CPU the texture's buffer as it is
     texels[:H] = rgb
     flat = texels[H:].reshape(-1, 3)
     flat[:] = 0

@@ -32,6 +32,7 @@ import numpy as np
 import rasterio
 from rasterio.transform import from_origin
 
+from rfodg_jax.core import transfer
 from rfodg_jax.terrain.relief import hillshade
 
 VERSION = 2  # bump when the generated content changes: a new cache folder is used
@@ -482,9 +483,7 @@ def _staged(slot, a: np.ndarray) -> np.ndarray:
     bufs = _THREAD.__dict__.setdefault("staging", {})
     b = bufs.get(slot)
     if b is None or b.shape != a.shape or b.dtype != a.dtype:
-        raw = np.empty(a.nbytes + 64, np.uint8)
-        off = -raw.ctypes.data % 64
-        b = bufs[slot] = raw[off : off + a.nbytes].view(a.dtype).reshape(a.shape)
+        b = bufs[slot] = transfer.aligned_empty(a.shape, a.dtype)
     np.copyto(b, a)
     return b
 
