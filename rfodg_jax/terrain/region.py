@@ -503,8 +503,12 @@ def overview_factors(width_px: int, height_px: int, block_px: int = 256) -> list
 
 
 def geotiff_profile(grid: WorldGrid, bands: int, dtype: str, nodata=None) -> dict:
-    """The rasterio profile of the region's GeoTIFFs on ``grid``: 256² tiles, deflate with the
-    horizontal predictor, BigTIFF where needed, RGB photometric for three bands."""
+    """The rasterio profile of the region's GeoTIFFs on ``grid``: 256² tiles, deflate at level 1
+    with the horizontal predictor, BigTIFF where needed, RGB photometric for three bands.
+
+    Level 1, not GDAL's default 6: on the default region's orthophoto (11606 × 4606 RGB) it writes
+    in 1.5 s of CPU against 2.8 s, for a file 5 % larger (97 MB against 93 MB). Any level decodes
+    to the same pixels, and every GDAL reads it."""
     profile = dict(
         driver="GTiff",
         width=grid.nx,
@@ -518,6 +522,7 @@ def geotiff_profile(grid: WorldGrid, bands: int, dtype: str, nodata=None) -> dic
         blockxsize=256,
         blockysize=256,
         compress="deflate",
+        zlevel=1,
         predictor=2,
         num_threads="all_cpus",
         bigtiff="if_safer",
