@@ -166,3 +166,35 @@ def test_llvm_level_1_writes_the_same_dataset_as_level_3(tmp_path):
     assert len(pngs) == m1["summary"]["frames"] > 0
     for p in pngs:
         assert (out["1"] / p).read_bytes() == (out["3"] / p).read_bytes(), p
+
+
+def test_the_job_process_freezes_its_modules_once_and_still_collects_cycles():
+    """``rfodg-generate`` moves the imported modules' objects out of the garbage collector's reach
+    and collects less often (job/cli.collect_less): once a process, and garbage in reference
+    cycles is still collected. In a process of its own, not to change pytest's collector."""
+    import json
+    import subprocess
+    import sys
+
+    code = """
+import gc, json, weakref
+import rfodg_jax.job.generate
+from rfodg_jax.job import cli
+before = gc.get_freeze_count()
+cli.collect_less()
+first, threshold = gc.get_freeze_count(), gc.get_threshold()
+junk = [object() for _ in range(1000)]
+cli.collect_less()  # a sweep's next job in the same process
+second = gc.get_freeze_count()
+class Node: pass
+a = Node(); a.me = a; alive = weakref.ref(a); del a
+gc.collect()
+print(json.dumps([before, first, second, threshold[0], alive() is None]))
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    before, first, second, gen0, cycle_freed = json.loads(r.stdout.strip().splitlines()[-1])
+    assert before == 0 and first > 100_000  # JAX's, MJX's... objects, all of them
+    assert second == first  # not frozen again: the first job's objects stay collectable
+    assert gen0 >= 10_000
+    assert cycle_freed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 
@@ -60,6 +61,7 @@ def _hydra_main(cfg: DictConfig) -> None:
     from rfodg_jax.job.generate import generate
     from rfodg_jax.terrain import default_region
 
+    collect_less()
     hc = HydraConfig.get()
     compile_cache.enable(default_region.cache_dir((cfg.get("terrain") or {}).get("cache_dir")).parent)
     try:
@@ -83,6 +85,23 @@ def _hydra_main(cfg: DictConfig) -> None:
     except RfodgError as e:
         print(f"rfodg-generate: error: {e}", file=sys.stderr)
         sys.exit(2)
+
+
+def collect_less(gen0_threshold: int = 10_000) -> None:
+    """Python's cyclic garbage collector, set for a process that traces large JAX programs.
+
+    Tracing the rollout and the renderer makes millions of small objects, and by default (700
+    allocations) the collector ran 1,460 times in a first default run, 10 of them full passes over
+    every object the imports had made (JAX, MJX, SciPy...): 1.6 s, holding the GIL that the
+    compile threads' tracing needs. The modules' objects are moved out of its reach
+    (``gc.freeze``: they live as long as the process anyway) and the youngest generation is
+    collected every ``gen0_threshold`` allocations: 0.5 s in 44 passes, with the same dataset.
+    Garbage in reference cycles is still collected, only later. Frozen once a process: a sweep's
+    later jobs (Hydra's basic launcher runs them in this process) freeze nothing of the earlier ones'."""
+    if gc.get_freeze_count() == 0:
+        gc.freeze()
+    g0, g1, g2 = gc.get_threshold()
+    gc.set_threshold(max(g0, gen0_threshold), g1, g2)
 
 
 if __name__ == "__main__":
