@@ -124,7 +124,7 @@ class PendingRegion:
         self._thread: threading.Thread | None = None
         self._done = False
         try:
-            self._dem_m, self._grid = write_dem_grid(self.tmp)
+            write_dem(self.tmp / DEM_NAME)
         except BaseException:
             shutil.rmtree(self.tmp, ignore_errors=True)
             raise
@@ -143,7 +143,10 @@ class PendingRegion:
         def run():
             try:
                 _lower_priority()
-                write_ortho(self.tmp, self._dem_m, self._grid, self._cancel)
+                # the heights the orthophoto is made on, resampled here: the plan resamples the same
+                # DEM file onto the same grid on the main thread meanwhile (0.6-0.9 s each)
+                dem_m, grid = dem_grid(self.tmp)
+                write_ortho(self.tmp, dem_m, grid, self._cancel)
                 if then is not None:
                     self.value = then(self.tmp / DEM_NAME, self.tmp / ORTHO_NAME)
             except BaseException as e:
@@ -645,10 +648,15 @@ class GeoTiffRows:
 def write_dem_grid(out_dir) -> tuple[np.ndarray, object]:
     """Write the default DEM into ``out_dir``; (its heights on the default world grid, that grid):
     what the orthophoto is made on."""
+    write_dem(Path(out_dir) / DEM_NAME)
+    return dem_grid(out_dir)
+
+
+def dem_grid(out_dir) -> tuple[np.ndarray, object]:
+    """(The heights of the default DEM written in ``out_dir`` on the default world grid, that grid)."""
     from rfodg_jax.terrain.region import fill_holes, read_dem_source, resample_dem, world_grid_for
 
     out_dir = Path(out_dir)
-    write_dem(out_dir / DEM_NAME)
     z, crs, transform = read_dem_source(out_dir / DEM_NAME)
     z, _ = fill_holes(z)
     grid = world_grid_for(crs, transform, z.shape[1], z.shape[0])
