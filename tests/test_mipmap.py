@@ -339,7 +339,11 @@ def test_an_oblique_view_of_the_checkerboard_is_grey_where_pixels_span_texels(ca
 
 def test_frames_from_75_m_are_the_bilinear_frames_bit_for_bit(default_region):
     """At the default heights a pixel covers less than one orthophoto pixel (GSD 0.27 m at 75 m on the
-    1 m orthophoto): the trilinear frames are exactly the bilinear ones."""
+    1 m orthophoto): the trilinear frames are exactly the bilinear ones, alone (one lookup) and side
+    by side (both levels looked up, the level-0 weight 1). Each filter is compared with the other
+    rendered the same way: over real terrain a frame rendered alone and the same frame rendered side
+    by side are two programs, whose march may round a few pixels differently on some CPUs
+    (docs/rendering.md#texture-filtering)."""
     from rfodg_jax.terrain import region as terrain
 
     region = terrain.load_region(*default_region)
@@ -351,10 +355,11 @@ def test_frames_from_75_m_are_the_bilinear_frames_bit_for_bit(default_region):
     z = np.asarray(height_at(scene.hf, jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))) + 75.0
     p = np.c_[x, y, z]
     q = np.stack([rpy_to_quat_wxyz(r, pt, a) for r, pt, a in zip(*rng.normal(0, 0.05, (2, n)), rng.uniform(0, 6.3, n))])
-    a = render(CFGS["bilinear"], scene, cam, p, q)
-    b = render(CFGS["trilinear"], scene, cam, p, q, vmap_frames=n)  # side by side: both levels looked up
-    assert a.std() > 10  # real orthophoto frames, not sky
-    assert np.array_equal(a, b)
+    for vmap_frames in (1, n):  # alone, then side by side (both levels looked up)
+        a = render(CFGS["bilinear"], scene, cam, p, q, vmap_frames=vmap_frames)
+        b = render(CFGS["trilinear"], scene, cam, p, q, vmap_frames=vmap_frames)
+        assert a.std() > 10  # real orthophoto frames, not sky
+        assert np.array_equal(a, b), vmap_frames
 
 
 def test_a_frame_alone_is_the_frame_rendered_beside_others_magnified_or_not(cam):

@@ -3,9 +3,10 @@ fresh virtual environment, whose ``rfodg-generate`` runs a tiny job from a folde
 checkout (so its Hydra configuration must come from the installed package, not from a ``conf/``
 beside the sources).
 
-The virtual environment sees the system's site-packages for the dependencies (JAX, MuJoCo, GDAL
-...: hundreds of MB that the test need not install again); the test checks that ``rfodg_jax``
-itself is imported from the wheel in the virtual environment, not from this checkout.
+The virtual environment sees the site-packages of the Python running the tests for the
+dependencies (JAX, MuJoCo, GDAL ...: hundreds of MB that the test need not install again), through
+a path file; the test checks that ``rfodg_jax`` itself is imported from the wheel in the virtual
+environment, not from this checkout.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import site
 import subprocess
 import sys
 import venv
@@ -53,9 +55,16 @@ def test_wheel_ships_the_configuration(wheel):
 
 def test_wheel_installed_in_a_fresh_venv_runs_a_job_outside_the_checkout(wheel, tmp_path):
     env_dir = tmp_path / "venv"
-    venv.EnvBuilder(system_site_packages=True, with_pip=True).create(env_dir)
+    venv.EnvBuilder(with_pip=True).create(env_dir)
     bindir = env_dir / ("Scripts" if os.name == "nt" else "bin")
     py = bindir / "python"
+    # The dependencies as the tests' own Python has them, whether that is a virtual environment
+    # (``system_site_packages`` would see its base interpreter's, not these) or the system's. A
+    # plain path in a .pth file: the .pth files in those folders (an editable install of this
+    # checkout among them) are not run, and the venv's own site-packages, with the wheel, comes first.
+    venv_site = Path(_run([py, "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], cwd=tmp_path).strip())
+    deps = [p for p in [*site.getsitepackages(), site.getusersitepackages()] if Path(p).is_dir()]
+    (venv_site / "_rfodg_test_deps.pth").write_text("".join(f"{p}\n" for p in deps))
     _run([py, "-m", "pip", "install", "--no-deps", "--no-index", "--quiet", wheel], cwd=tmp_path)
 
     work = tmp_path / "elsewhere"  # outside the checkout: nothing relative to the sources can be found
