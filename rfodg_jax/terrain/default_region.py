@@ -645,15 +645,9 @@ class GeoTiffRows:
             raise self._error
 
 
-def write_dem_grid(out_dir) -> tuple[np.ndarray, object]:
-    """Write the default DEM into ``out_dir``; (its heights on the default world grid, that grid):
-    what the orthophoto is made on."""
-    write_dem(Path(out_dir) / DEM_NAME)
-    return dem_grid(out_dir)
-
-
 def dem_grid(out_dir) -> tuple[np.ndarray, object]:
-    """(The heights of the default DEM written in ``out_dir`` on the default world grid, that grid)."""
+    """(The heights of the default DEM written in ``out_dir`` on the default world grid, that grid):
+    what the orthophoto is made on."""
     from rfodg_jax.terrain.region import fill_holes, read_dem_source, resample_dem, world_grid_for
 
     out_dir = Path(out_dir)
@@ -664,7 +658,7 @@ def dem_grid(out_dir) -> tuple[np.ndarray, object]:
 
 
 def write_ortho(out_dir, dem: np.ndarray, grid, cancel: threading.Event | None = None) -> None:
-    """Write the default orthophoto for ``dem`` on ``grid`` (:func:`write_dem_grid`) into
+    """Write the default orthophoto for ``dem`` on ``grid`` (:func:`dem_grid`) into
     ``out_dir``, strip by strip as it is made, then complete.json. ``cancel``: set, the next strip
     stops it (an exception; the file is left incomplete, and no complete.json)."""
     from rfodg_jax.terrain.region import ortho_factor
@@ -685,5 +679,5 @@ def write_ortho(out_dir, dem: np.ndarray, grid, cancel: threading.Event | None =
 def generate(out_dir) -> None:
     """Write the default DEM and orthophoto into ``out_dir`` (used once, then cached). The
     orthophoto is written strip by strip as it is made."""
-    dem, grid = write_dem_grid(out_dir)
-    write_ortho(out_dir, dem, grid)
+    write_dem(Path(out_dir) / DEM_NAME)
+    write_ortho(out_dir, *dem_grid(out_dir))
