@@ -19,6 +19,31 @@ def flown(sim):
     return trajs, rows, states
 
 
+def test_the_hardware_drawn_for_the_manifest_is_the_hardware_flown_without_a_program(flown, monkeypatch):
+    """With variability off (the default) the manifest's per-flight hardware is the nominal vehicle's
+    (every scale 1, every misalignment and lever offset 0), the values the flights flew with, made on
+    the host: the jitted draw is not called."""
+    from rfodg_jax.flights.placement import flight_keys
+    from rfodg_jax.physics import rollout
+    from rfodg_jax.physics.variability import VariabilityConfig
+
+    def refuse(*a, **k):
+        raise AssertionError("compiled a program for the nominal vehicle")
+
+    monkeypatch.setattr(rollout, "_draw_hardware", refuse)
+    hw = rollout.draw_hardware(VariabilityConfig(), flight_keys(0, np.arange(BATCH)))
+    flown_hw = flown[2].hardware
+    for name in ("mass_scale", "inertia_scale", "thrust_scale", "torque_scale", "motor_tau_scale"):
+        assert isinstance(getattr(hw, name), np.ndarray)
+        np.testing.assert_array_equal(getattr(hw, name), np.ones_like(getattr(flown_hw, name)), err_msg=name)
+        np.testing.assert_array_equal(getattr(hw, name), getattr(flown_hw, name), err_msg=name)
+    for name in ("imu_misalignment_rad", "accel_scale", "gyro_scale", "camera_misalignment_rad", "gps_lever_offset_m"):
+        np.testing.assert_array_equal(getattr(hw, name), getattr(flown_hw, name), err_msg=name)
+        assert getattr(hw, name).shape == (BATCH, 3)
+    assert not np.any(hw.camera_misalignment_rad) and not np.any(hw.gps_lever_offset_m)
+    np.testing.assert_array_equal(hw.accel_scale, 1.0)
+
+
 def test_flown_path_tracks_reference(flown):
     trajs, rows, _ = flown
     err = np.linalg.norm(rows["pos_m"] - rows["ref_pos_m"], axis=-1)

@@ -20,6 +20,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rfodg_jax.core import prng
 from rfodg_jax.core.heightfield import Heightfield, height_at
@@ -104,9 +105,20 @@ def draw_winds(wind_cfg: WindConfig, flight_keys) -> wind_mod.WindParams:
     return jax.vmap(lambda k: wind_mod.draw(wind_cfg, prng.domain_key(k, prng.WIND)).params)(flight_keys)
 
 
-@functools.partial(jax.jit, static_argnames=("var_cfg",))
 def draw_hardware(var_cfg: VariabilityConfig, flight_keys) -> Hardware:
-    """The hardware init_flight draws for each flight (batched)."""
+    """The hardware init_flight draws for each flight (batched). With variability off every flight
+    flies the nominal vehicle: its values are broadcast on the host, with no program to compile (on
+    a fresh machine that compile came amid the rollout's and took seconds of the set-up)."""
+    if not var_cfg.enabled:
+        n = len(flight_keys)
+        return jax.tree_util.tree_map(
+            lambda x: np.broadcast_to(np.asarray(x), (n, *np.shape(x))).copy(), variability.nominal()
+        )
+    return _draw_hardware(var_cfg, flight_keys)
+
+
+@functools.partial(jax.jit, static_argnames=("var_cfg",))
+def _draw_hardware(var_cfg: VariabilityConfig, flight_keys) -> Hardware:
     return jax.vmap(lambda k: variability.draw(var_cfg, prng.domain_key(k, prng.VARIABILITY)))(flight_keys)
 
 
