@@ -107,8 +107,8 @@ def draw_winds(wind_cfg: WindConfig, flight_keys) -> wind_mod.WindParams:
 
 def draw_hardware(var_cfg: VariabilityConfig, flight_keys) -> Hardware:
     """The hardware init_flight draws for each flight (batched). With variability off every flight
-    flies the nominal vehicle: its values are broadcast on the host, with no program to compile (on
-    a fresh machine that compile came amid the rollout's and took seconds of the set-up)."""
+    flies the nominal vehicle: its values are broadcast on the host, with no program to compile for
+    the manifest (about 1 s of XLA compile on a CPU, more amid the rollout's own compiles)."""
     if not var_cfg.enabled:
         n = len(flight_keys)
         return jax.tree_util.tree_map(
