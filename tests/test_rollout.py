@@ -20,7 +20,7 @@ def flown(sim):
 
 
 def test_the_hardware_drawn_for_the_manifest_is_the_hardware_flown_without_a_program(flown, monkeypatch):
-    """With variability off (the default) the manifest's per-flight hardware is the nominal vehicle's
+    """With variability off (as most test jobs fly) the manifest's per-flight hardware is the nominal vehicle's
     (every scale 1, every misalignment and lever offset 0), the values the flights flew with, made on
     the host: the jitted draw is not called."""
     from rfodg_jax.flights.placement import flight_keys
