@@ -19,29 +19,41 @@ def flown(sim):
     return trajs, rows, states
 
 
-def test_the_hardware_drawn_for_the_manifest_is_the_hardware_flown_without_a_program(flown, monkeypatch):
-    """With variability off (as most test jobs fly) the manifest's per-flight hardware is the nominal vehicle's
-    (every scale 1, every misalignment and lever offset 0), the values the flights flew with, made on
-    the host: the jitted draw is not called."""
+def test_the_manifest_records_the_hardware_each_flight_flies_with(sim):
+    """The manifest's per-flight hardware (``draw_hardware``, drawn before anything flies) is the
+    hardware ``init_flights`` gives each flight's state, bit for bit, with variability on as in the
+    default vehicle; each value lies within its spread around nominal and differs between flights."""
+    import jax
+    from conftest import sensor_suite
+
     from rfodg_jax.flights.placement import flight_keys
     from rfodg_jax.physics import rollout
+    from rfodg_jax.physics.engines import rigid_body
     from rfodg_jax.physics.variability import VariabilityConfig
 
-    def refuse(*a, **k):
-        raise AssertionError("compiled a program for the nominal vehicle")
-
-    monkeypatch.setattr(rollout, "_draw_hardware", refuse)
-    hw = rollout.draw_hardware(VariabilityConfig(), flight_keys(0, np.arange(BATCH)))
-    flown_hw = flown[2].hardware
-    for name in ("mass_scale", "inertia_scale", "thrust_scale", "torque_scale", "motor_tau_scale"):
-        assert isinstance(getattr(hw, name), np.ndarray)
-        np.testing.assert_array_equal(getattr(hw, name), np.ones_like(getattr(flown_hw, name)), err_msg=name)
-        np.testing.assert_array_equal(getattr(hw, name), getattr(flown_hw, name), err_msg=name)
-    for name in ("imu_misalignment_rad", "accel_scale", "gyro_scale", "camera_misalignment_rad", "gps_lever_offset_m"):
-        np.testing.assert_array_equal(getattr(hw, name), getattr(flown_hw, name), err_msg=name)
-        assert getattr(hw, name).shape == (BATCH, 3)
-    assert not np.any(hw.camera_misalignment_rad) and not np.any(hw.gps_lever_offset_m)
-    np.testing.assert_array_equal(hw.accel_scale, 1.0)
+    var = VariabilityConfig.from_cfg(
+        {"enabled": True, "mass_pct": 3.0, "thrust_coeff_pct": 3.0, "camera_mount_deg": 0.5, "gps_lever_arm_m": 0.02}
+    )
+    sc = rollout.StepConfig(
+        sensors=sensor_suite(),
+        collision_radius_m=sim["vehicle"].collision_radius_m,
+        engine="rigid_body",
+        estimator=None,
+        feedback="truth",
+        variability=var,
+    )
+    tr = jax.tree_util.tree_map(jnp.asarray, place_flights(5, np.arange(BATCH), sim["hf"], PlacementConfig())[0])
+    keys = flight_keys(7, np.arange(BATCH))
+    model = rigid_body.build_model(sim["vehicle"], 0.005)
+    flown = jax.tree_util.tree_map(np.asarray, rollout.init_flights(model, sim["cp"], sc, tr, keys).hardware)
+    recorded = jax.tree_util.tree_map(np.asarray, rollout.draw_hardware(var, keys))
+    for name in ("mass_scale", "thrust_scale", "camera_misalignment_rad", "gps_lever_offset_m", "gyro_scale"):
+        np.testing.assert_array_equal(getattr(recorded, name), getattr(flown, name), err_msg=name)
+    assert np.all(np.abs(flown.mass_scale - 1.0) <= 0.03) and len(np.unique(flown.mass_scale)) == BATCH
+    assert np.all(np.abs(flown.thrust_scale - 1.0) <= 0.03) and flown.thrust_scale.shape == (BATCH, 4)
+    assert np.all(np.abs(flown.camera_misalignment_rad) <= np.deg2rad(0.5)) and np.any(flown.camera_misalignment_rad)
+    assert np.all(np.abs(flown.gps_lever_offset_m) <= 0.02)
+    np.testing.assert_array_equal(flown.gyro_scale, 1.0)  # a spread of 0: the nominal value
 
 
 def test_flown_path_tracks_reference(flown):

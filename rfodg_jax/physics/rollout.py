@@ -20,7 +20,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from rfodg_jax.core import prng
 from rfodg_jax.core.heightfield import Heightfield, height_at
@@ -105,20 +104,9 @@ def draw_winds(wind_cfg: WindConfig, flight_keys) -> wind_mod.WindParams:
     return jax.vmap(lambda k: wind_mod.draw(wind_cfg, prng.domain_key(k, prng.WIND)).params)(flight_keys)
 
 
-def draw_hardware(var_cfg: VariabilityConfig, flight_keys) -> Hardware:
-    """The hardware init_flight draws for each flight (batched). With variability off every flight
-    flies the nominal vehicle: its values are broadcast on the host, with no program to compile for
-    the manifest (about 1 s of XLA compile on a CPU, more amid the rollout's own compiles)."""
-    if not var_cfg.enabled:
-        n = len(flight_keys)
-        return jax.tree_util.tree_map(
-            lambda x: np.broadcast_to(np.asarray(x), (n, *np.shape(x))).copy(), variability.nominal()
-        )
-    return _draw_hardware(var_cfg, flight_keys)
-
-
 @functools.partial(jax.jit, static_argnames=("var_cfg",))
-def _draw_hardware(var_cfg: VariabilityConfig, flight_keys) -> Hardware:
+def draw_hardware(var_cfg: VariabilityConfig, flight_keys) -> Hardware:
+    """The hardware init_flight draws for each flight (batched)."""
     return jax.vmap(lambda k: variability.draw(var_cfg, prng.domain_key(k, prng.VARIABILITY)))(flight_keys)
 
 
