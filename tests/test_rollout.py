@@ -47,8 +47,8 @@ def test_the_manifest_records_the_hardware_each_flight_flies_with(sim):
     model = rigid_body.build_model(sim["vehicle"], 0.005)
     flown = jax.tree_util.tree_map(np.asarray, rollout.init_flights(model, sim["cp"], sc, tr, keys).hardware)
     recorded = jax.tree_util.tree_map(np.asarray, rollout.draw_hardware(var, keys))
-    for name in ("mass_scale", "thrust_scale", "camera_misalignment_rad", "gps_lever_offset_m", "gyro_scale"):
-        np.testing.assert_array_equal(getattr(recorded, name), getattr(flown, name), err_msg=name)
+    assert jax.tree_util.tree_structure(recorded) == jax.tree_util.tree_structure(flown)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, recorded, flown)  # every field, bit for bit
     assert np.all(np.abs(flown.mass_scale - 1.0) <= 0.03) and len(np.unique(flown.mass_scale)) == BATCH
     assert np.all(np.abs(flown.thrust_scale - 1.0) <= 0.03) and flown.thrust_scale.shape == (BATCH, 4)
     assert np.all(np.abs(flown.camera_misalignment_rad) <= np.deg2rad(0.5)) and np.any(flown.camera_misalignment_rad)
